@@ -1,0 +1,55 @@
+//! Compensators: models that map what the magnetometer says to the heading the
+//! GPS-aided autopilot would report. Pure estimators: no I/O, no MAVLink.
+//!
+//! Each model sits behind [`Compensator`], so replay, the live bridge and the
+//! evaluation harness can swap them by configuration.
+
+pub mod paper;
+
+/// One magnetometer sample, tilt-compensated and with its context, as a
+/// compensator sees it. Angles in radians, NED / body FRD.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CompInput {
+    /// Message time of the magnetometer sample, seconds on the core's clock.
+    pub t_s: f64,
+    /// Raw true heading: tilt-compensated magnetic heading plus declination, in (−π, π].
+    pub raw_heading_rad: f64,
+    /// Roll and pitch used for the tilt compensation (interpolated ATTITUDE).
+    pub roll_rad: f64,
+    pub pitch_rad: f64,
+    /// The (optionally denoised) field in body axes, milligauss.
+    pub field_body_mgauss: [f64; 3],
+    /// Battery current where the autopilot reports it.
+    pub current_a: Option<f64>,
+}
+
+/// A heading with its uncertainty.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Estimate {
+    /// Compensated true heading, (−π, π].
+    pub heading_rad: f64,
+    /// Variance of `heading_rad`, rad².
+    pub variance_rad2: f64,
+}
+
+/// What one training step did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrainOutcome {
+    /// Reference minus prediction before the update, wrapped to (−π, π].
+    pub innovation_rad: f64,
+    /// False when the sample was rejected (gated) and the model left unchanged.
+    pub accepted: bool,
+}
+
+/// A model that learns online and predicts a heading with its variance.
+pub trait Compensator: Send {
+    /// Short model name, as used in config and reports (`"paper"`).
+    fn name(&self) -> &'static str;
+
+    /// The compensated heading for `x`, without learning from it.
+    fn predict(&self, x: &CompInput) -> Estimate;
+
+    /// Learns from one sample and its reference heading (ATTITUDE.yaw while
+    /// GPS is healthy).
+    fn train(&mut self, x: &CompInput, reference_rad: f64) -> TrainOutcome;
+}

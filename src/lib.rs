@@ -1,0 +1,12 @@
+//! magbridge: learns, online, a compensator that maps a magnetometer heading to
+//! the autopilot's GPS-aided heading, and sends the compensated heading back
+//! over MAVLink when GPS is lost.
+//!
+//! # Layout
+//! - [`angle`]: wrap, difference, circular mean, interpolation on the circle.
+//! - [`tlog`]: `.tlog` records (UNIX µs + raw MAVLink packet): frames, streaming decoder, writer.
+//! - [`compensator`]: the compensator trait and the models behind it.
+
+pub mod angle;
+pub mod compensator;
+pub mod tlog;
