@@ -2,10 +2,16 @@
 //! microseconds followed by one raw MAVLink v1 or v2 packet.
 //!
 //! [`Frame`] holds one raw packet and knows its framing; [`TlogWriter`] writes
-//! records; the decoder streams them back with resynchronisation.
+//! records; [`TlogDecoder`] (sans-I/O) and [`TlogReader`] (over any `Read`)
+//! stream them back with resynchronisation.
 
+mod decoder;
 mod writer;
 
+pub use decoder::{
+    OpenError, Record, TlogDecoder, TlogReader, TlogStats, MAX_RECORD_LEN, MAX_TIME_USEC,
+    MIN_TIME_USEC, PUSH_LEN, READ_LEN,
+};
 pub use writer::TlogWriter;
 
 use mavlink::dialects::ardupilotmega::MavMessage;
