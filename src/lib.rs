@@ -4,9 +4,13 @@
 //!
 //! # Layout
 //! - [`angle`]: wrap, difference, circular mean, interpolation on the circle.
-//! - [`tlog`]: `.tlog` records (UNIX µs + raw MAVLink packet): frames, streaming decoder, writer.
+//! - [`tlog`]: `.tlog` records (UNIX µs + raw MAVLink packet): frames, a resynchronising
+//!   streaming decoder and reader, writer.
+//! - [`distort`]: copies a tlog with hard- and soft-iron errors added to every magnetometer
+//!   vector, to test compensators on simulator logs.
 //! - [`compensator`]: the compensator trait and the models behind it.
 
 pub mod angle;
 pub mod compensator;
+pub mod distort;
 pub mod tlog;
