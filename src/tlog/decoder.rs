@@ -5,44 +5,7 @@
 //! input gives the same records and the same [`TlogStats`] however it is split
 //! into pushes. [`TlogReader`] drives it from any [`Read`].
 //!
-//! # Resynchronisation
-//! A record is accepted at position `p` when all of these hold:
-//! 1. the 8-byte big-endian timestamp lies in [`MIN_TIME_USEC`]..=[`MAX_TIME_USEC`]
-//!    (years 2000 to 2100);
-//! 2. a start marker follows ([`STX_V1`] or [`STX_V2`]), and for v2 no
-//!    incompatibility flag other than [`IFLAG_SIGNED`] is set;
-//! 3. the packet its length byte announces (plus 13 signature bytes when signed)
-//!    is there;
-//! 4. the X.25 CRC over the packet, seeded with the message's CRC_EXTRA, matches.
-//!
-//! When 1–3 hold but 4 does not, the record is doubtful and the decision looks
-//! at what follows it. If the bytes after it look like the start of a record
-//! (1 and 2), or the input ends there, it is counted in
-//! [`crc_errors`](TlogStats::crc_errors) and skipped whole; otherwise the byte
-//! at `p` is garbage. Garbage advances one byte and counts one
-//! [`skipped_bytes`](TlogStats::skipped_bytes), so a stray byte inside or
-//! between records costs only the bytes around it.
-//!
-//! A message id the dialect does not know has no CRC_EXTRA, so its CRC cannot
-//! be checked. Such a packet is accepted as a record when what follows looks
-//! like a record start (or the input ends), counted in
-//! [`unknown_ids`](TlogStats::unknown_ids), and handed on: the caller's
-//! [`Frame::parse`] fails on it, while a copier can pass it through unchanged.
-//!
-//! At the end of input ([`finish`](TlogDecoder::finish)) a candidate that would
-//! need more bytes is garbage, so the tail of a truncated record is skipped a
-//! byte at a time and any complete record inside it is still found. Every input
-//! byte ends up in exactly one record or in `skipped_bytes`.
-//!
-//! # Memory
-//! The decoder holds only input it has not decoded yet. After `next_record`
-//! returns `None` that is at most one incomplete record plus the start of the
-//! next (under 300 bytes), moved to the front of the buffer. What a single
-//! `push` brings is held until it is drained, so the caller bounds memory by
-//! the size of its pushes: [`TlogReader`] pushes [`PUSH_LEN`]-byte slices and
-//! drains between them, so it never holds more than about 4.4 KB in the decoder
-//! (plus its 64 KiB read buffer), whatever the size of the log. A buffer grown
-//! by one huge push is released once it has been drained.
+//! See [`TlogDecoder`] for the resynchronisation rules and the memory bound.
 
 use std::fs::File;
 use std::io::{self, Read};
@@ -122,8 +85,46 @@ impl TlogStats {
     }
 }
 
-/// Push-based tlog decoder; see the [module documentation](self) for the
-/// resynchronisation rules and the memory bound.
+/// Push-based tlog decoder.
+///
+/// # Resynchronisation
+/// A record is accepted at position `p` when all of these hold:
+/// 1. the 8-byte big-endian timestamp lies in [`MIN_TIME_USEC`]..=[`MAX_TIME_USEC`]
+///    (years 2000 to 2100);
+/// 2. a start marker follows ([`STX_V1`] or [`STX_V2`]), and for v2 no
+///    incompatibility flag other than [`IFLAG_SIGNED`] is set;
+/// 3. the packet its length byte announces (plus 13 signature bytes when signed)
+///    is there;
+/// 4. the X.25 CRC over the packet, seeded with the message's CRC_EXTRA, matches.
+///
+/// When 1–3 hold but 4 does not, the record is doubtful and the decision looks
+/// at what follows it. If the bytes after it look like the start of a record
+/// (1 and 2), or the input ends there, it is counted in
+/// [`crc_errors`](TlogStats::crc_errors) and skipped whole; otherwise the byte
+/// at `p` is garbage. Garbage advances one byte and counts one
+/// [`skipped_bytes`](TlogStats::skipped_bytes), so a stray byte inside or
+/// between records costs only the bytes around it.
+///
+/// A message id the dialect does not know has no CRC_EXTRA, so its CRC cannot
+/// be checked. Such a packet is accepted as a record when what follows looks
+/// like a record start (or the input ends), counted in
+/// [`unknown_ids`](TlogStats::unknown_ids), and handed on: the caller's
+/// [`Frame::parse`] fails on it, while a copier can pass it through unchanged.
+///
+/// At the end of input ([`finish`](TlogDecoder::finish)) a candidate that would
+/// need more bytes is garbage, so the tail of a truncated record is skipped a
+/// byte at a time and any complete record inside it is still found. Every input
+/// byte ends up in exactly one record or in `skipped_bytes`.
+///
+/// # Memory
+/// The decoder holds only input it has not decoded yet. After `next_record`
+/// returns `None` that is at most one incomplete record plus the start of the
+/// next (under 300 bytes), moved to the front of the buffer. What a single
+/// `push` brings is held until it is drained, so the caller bounds memory by
+/// the size of its pushes: [`TlogReader`] pushes [`PUSH_LEN`]-byte slices and
+/// drains between them, so it never holds more than about 4.4 KB in the decoder
+/// (plus its 64 KiB read buffer), whatever the size of the log. A buffer grown
+/// by one huge push is released once it has been drained.
 #[derive(Debug, Default)]
 pub struct TlogDecoder {
     buf: Vec<u8>,
