@@ -6,7 +6,11 @@
 //! - [`angle`]: wrap, difference, circular mean, interpolation on the circle.
 //! - [`tlog`]: `.tlog` records (UNIX µs + raw MAVLink packet): frames, streaming decoder, writer.
 //! - [`compensator`]: the compensator trait and the models behind it.
+//! - [`config_error`]: a bad configuration value, named by key, value and what is accepted.
+//! - [`rng`]: SplitMix64, a tiny seedable PRNG for initialisation and seeded tests.
 
 pub mod angle;
 pub mod compensator;
+pub mod config_error;
+pub mod rng;
 pub mod tlog;
