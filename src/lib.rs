@@ -5,7 +5,8 @@
 //! # Layout
 //! - [`angle`]: wrap, difference, circular mean, interpolation on the circle.
 //! - [`tlog`]: `.tlog` records (UNIX µs + raw MAVLink packet): frames, streaming decoder, writer.
-//! - [`compensator`]: the compensator trait and the models behind it.
+//! - [`compensator`]: the compensator trait and the models behind it
+//!   ([`compensator::paper`]: the paper's network trained by a global EKF).
 //! - [`config_error`]: a bad configuration value, named by key, value and what is accepted.
 //! - [`rng`]: SplitMix64, a tiny seedable PRNG for initialisation and seeded tests.
 
