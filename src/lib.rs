@@ -7,6 +7,7 @@
 //! - [`tlog`]: `.tlog` records (UNIX µs + raw MAVLink packet): frames, streaming decoder, writer.
 //! - [`compensator`]: the compensator trait and the models behind it
 //!   ([`compensator::paper`]: the paper's network trained by a global EKF).
+//! - [`wavelet`]: causal sliding-window Daubechies wavelet denoiser, one per field axis.
 //! - [`config_error`]: a bad configuration value, named by key, value and what is accepted.
 //! - [`rng`]: SplitMix64, a tiny seedable PRNG for initialisation and seeded tests.
 
@@ -15,3 +16,4 @@ pub mod compensator;
 pub mod config_error;
 pub mod rng;
 pub mod tlog;
+pub mod wavelet;
