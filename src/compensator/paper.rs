@@ -13,13 +13,15 @@
 //! w = [a₀ … a_{s−1} | b₀ … b_{s−1} | v₀ … v_{s−1} | c]   (3s + 1 weights)
 //! ```
 //!
-//! The true heading is continuous on the circle, but a one-input net sees a
-//! jump at the input seam (`m = ±π`, due south). It does not need to model
-//! it: the output only has to be right modulo 2π, so the net learns the
-//! unwrapped ramp `h(u) ≈ πu − δ + 2πk` on (−1, 1], from about −π at one end
-//! to about +π at the other. Training makes that consistent because the
-//! innovation is the short way round, `angle::diff(d, h)`, and the output is
-//! wrapped to (−π, π].
+//! The map from raw to true heading, `m ↦ m − δ`, is continuous on the
+//! circle, but a one-input net sees a jump at the input seam (`m = ±π`, due
+//! south). It does not need to model it: the output only has to be right
+//! modulo 2π, so the net learns the unwrapped ramp, from about −π − δ(±π)
+//! at `u → −1` to about π − δ(±π) at `u = 1`, 2π apart. Training makes that
+//! consistent because the innovation is the short way round,
+//! `angle::diff(d, h)`, and the output is wrapped to (−π, π]. Each end of
+//! the input range learns its side of the seam; a sample whose noise carries
+//! it across simply trains the other end, which is as right.
 //!
 //! # Training: GEKF
 //! The weights are the state of a Kalman filter with a random-walk model and
@@ -47,7 +49,9 @@
 //! samples in that sector: a long straight leg then refreshes only its own
 //! sector instead of flushing the rest of the circle out of the buffer, so
 //! the revisits keep the whole lap in the model. The cost per `train` call is
-//! bounded: `1 + revisit_per_sample` updates of O((3s + 1)²).
+//! bounded: `1 + revisit_per_sample` updates of O((3s + 1)²). A rejected
+//! sample is neither stored nor followed by revisits: the model is left
+//! exactly as it was.
 //!
 //! # Keeping P from collapsing
 //! Revisits count each sample several times, which would shrink `P` as if
@@ -70,14 +74,20 @@
 //! model that is wrong for that long must say so, and relearn.
 //!
 //! # Variance
-//! `predict` reports `H P Hᵀ + max(R̂, var_floor²)`, where `R̂` is an EWMA of
-//! the squared pre-update innovations of new samples (never revisits, whose
-//! innovations the model has already been fitted to).
+//! `predict` reports `H P Hᵀ + max(R̂, sigma_floor²)`. `R̂` is estimated from
+//! the pre-update innovations of new samples (never revisits, whose
+//! innovations the model has already been fitted to), as an EWMA of
+//! `ν² − H P Hᵀ` (innovation-based adaptive estimation): the expected `ν²`
+//! is `H P Hᵀ + R`, so taking the weights' share out keeps `H P Hᵀ + R̂`
+//! equal to the mean squared innovation instead of counting the weight
+//! uncertainty twice. Where the net has seen data, `R̂` dominates; where it
+//! has not, `H P Hᵀ` is large, and says so.
 //!
 //! # Initialisation
 //! Deterministic from `seed`: hidden centres spread evenly over the input
-//! range with seeded jitter, slopes chosen so neighbouring sigmoids overlap,
-//! and the output layer fitted by least squares to the identity `h = πu`. An
+//! range, both ends included (that is where the seam needs flexibility),
+//! with seeded jitter, slopes chosen so neighbouring sigmoids overlap, and
+//! the output layer fitted by least squares to the identity `h = πu`. An
 //! untrained net therefore returns the raw heading, which is the best guess
 //! without data, instead of the arbitrary headings of the paper's random
 //! initialisation, and the ramp is shared by all neurons so each of them
@@ -197,7 +207,6 @@ impl PaperConfig {
         }
         check_range("revisit_per_sample", self.revisit_per_sample, 0, 16)?;
         check_range("gate_sigma", self.gate_sigma, 1.0, 1e6)?;
-        check_range("gate_after", self.gate_after, 0, u64::MAX)?;
         check_range("gate_reopen_after", self.gate_reopen_after, 1, u32::MAX)?;
         check_range("innovation_window", self.innovation_window, 1, 1_000_000)?;
         check_range("sigma_floor_deg", self.sigma_floor_deg, 1e-4, 90.0)?;
@@ -335,7 +344,8 @@ pub struct PaperNet {
     buffer: ReplayBuffer,
     /// Accepted new samples per heading sector, for the gate's warm-up.
     coverage: Vec<u64>,
-    /// `R̂`: EWMA of squared pre-update innovations of new samples, rad².
+    /// `R̂`: EWMA of `ν² − H P Hᵀ` over new samples, rad²; may dip below 0
+    /// early on, and is floored where it is used.
     innovation_var: f64,
     consecutive_rejections: u32,
     stats: PaperStats,
@@ -390,6 +400,10 @@ impl TryFrom<PaperNetState> for PaperNet {
             || !st.buffer.is_consistent()
         {
             return bad("replay buffer: does not match the configuration");
+        }
+        let cov = nalgebra::DMatrix::from_row_slice(n, n, &st.p);
+        if cov.cholesky().is_none() {
+            return bad("covariance: not positive definite");
         }
         if st.coverage.len() != st.cfg.buffer_sectors {
             return bad("coverage: wrong sector count");
@@ -538,12 +552,15 @@ fn initial_weights(s: usize, seed: u64) -> Vec<f64> {
 impl PaperNet {
     /// A fresh, untrained net (it returns about the raw heading).
     ///
-    /// The configuration should have passed [`PaperConfig::validate`]; out of
-    /// range values are clamped so that this cannot fail.
+    /// The configuration should have passed [`PaperConfig::validate`]; the
+    /// sizes are clamped to its ranges so that this cannot fail, and other
+    /// bad values make updates that are skipped and counted, not panics.
     pub fn new(cfg: &PaperConfig) -> PaperNet {
         let mut cfg = cfg.clone();
         cfg.hidden = cfg.hidden.clamp(1, MAX_HIDDEN);
         cfg.buffer_sectors = cfg.buffer_sectors.clamp(1, 360);
+        cfg.buffer = cfg.buffer.min(100_000);
+        cfg.innovation_window = cfg.innovation_window.max(1);
         let n = 3 * cfg.hidden + 1;
         let mut p = vec![0.0; n * n];
         for i in 0..n {
@@ -1084,6 +1101,27 @@ mod tests {
         assert_eq!(net.covariance(), before.covariance());
         let est = net.predict(&input(f64::NAN));
         assert!(est.heading_rad.is_nan() && est.variance_rad2 == f64::INFINITY);
+    }
+
+    #[test]
+    fn an_unvalidated_config_does_not_panic() {
+        let cfg = PaperConfig {
+            hidden: 0,
+            buffer_sectors: 0,
+            buffer: usize::MAX,
+            innovation_window: 0,
+            r_deg: 0.0,
+            p0: -1.0,
+            ..PaperConfig::default()
+        };
+        assert!(cfg.validate().is_err());
+        let mut net = PaperNet::new(&cfg);
+        for k in 0..100 {
+            let m = deg(k as f64 * 7.0);
+            net.train(&input(m), m);
+            assert!(net.weights().iter().all(|w| w.is_finite()));
+        }
+        let _ = net.predict(&input(1.0));
     }
 
     #[test]
