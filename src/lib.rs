@@ -6,7 +6,9 @@
 //! - [`angle`]: wrap, difference, circular mean, interpolation on the circle.
 //! - [`tlog`]: `.tlog` records (UNIX µs + raw MAVLink packet): frames, streaming decoder, writer.
 //! - [`compensator`]: the compensator trait and the models behind it.
+//! - [`sim`]: simulator writing ArduPilot-like `.tlog` files with ground truth (four scenarios).
 
 pub mod angle;
 pub mod compensator;
+pub mod sim;
 pub mod tlog;
