@@ -5,3 +5,5 @@
 mod kinematics;
 #[allow(dead_code)]
 mod rng;
+#[allow(dead_code)]
+mod vehicles;
