@@ -7,3 +7,5 @@ mod kinematics;
 mod rng;
 #[allow(dead_code)]
 mod vehicles;
+#[allow(dead_code)]
+mod magnetometer;
