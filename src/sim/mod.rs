@@ -29,6 +29,9 @@ mod scenario;
 mod telemetry;
 mod vehicles;
 
+#[cfg(test)]
+mod tests;
+
 use std::collections::BTreeMap;
 use std::io::Write;
 
