@@ -274,6 +274,11 @@ fn accelerometer_at_rest_reads_minus_one_g() {
         let truth = truth_run(sc, rest_s, 1);
         for t in &truth {
             assert!(t.vel_ned_m_s.norm() < 1e-12 && t.acc_ned_m_s2.norm() < 1e-12);
+            assert!(
+                t.body_rates().norm() < 1e-12,
+                "{sc}: turning at rest at {} s",
+                t.t_s
+            );
             let f = t.specific_force_body() * (1000.0 / kinematics::G);
             assert!((f.norm() - 1000.0).abs() < 1e-9, "{sc}: |f| {}", f.norm());
         }

@@ -522,6 +522,14 @@ const SPIN_RATE: f64 = 60.0 * PI / 180.0;
 
 impl Copter {
     pub(crate) fn new(p: CopterParams, dt: f64, rng: &mut Rng) -> Self {
+        let gust_n = GaussMarkov::stationary(0.8, 6.0, dt, rng);
+        let gust_e = GaussMarkov::stationary(0.8, 6.0, dt, rng);
+        let current_noise = GaussMarkov::stationary(0.6, 0.5, dt, rng);
+        // Standing on uneven ground: the attitude starts there, not level.
+        let ground_tilt = [
+            rng.signed(0.2, 1.0).to_radians(),
+            rng.signed(0.2, 1.0).to_radians(),
+        ];
         Copter {
             p,
             segs: Self::mission(&p),
@@ -530,17 +538,14 @@ impl Copter {
             idx: 0,
             legs_done: 0,
             yaw: Tracker2::new(p.initial_yaw_rad, 6.0, 1.0),
-            roll: Tracker2::new(0.0, 12.0, 0.8),
-            pitch: Tracker2::new(0.0, 12.0, 0.8),
+            roll: Tracker2::new(ground_tilt[0], 12.0, 0.8),
+            pitch: Tracker2::new(ground_tilt[1], 12.0, 0.8),
             turb_roll: NoiseOscillator::new(0.5_f64.to_radians(), 1.2, 0.4),
             turb_pitch: NoiseOscillator::new(0.5_f64.to_radians(), 1.0, 0.4),
-            gust_n: GaussMarkov::stationary(0.8, 6.0, dt, rng),
-            gust_e: GaussMarkov::stationary(0.8, 6.0, dt, rng),
-            current_noise: GaussMarkov::stationary(0.6, 0.5, dt, rng),
-            ground_tilt: [
-                rng.signed(0.2, 1.0).to_radians(),
-                rng.signed(0.2, 1.0).to_radians(),
-            ],
+            gust_n,
+            gust_e,
+            current_noise,
+            ground_tilt,
         }
     }
 
