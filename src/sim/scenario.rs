@@ -163,8 +163,8 @@ impl Scenario {
                 mag: MagRanges {
                     hard_xy_mg: (15.0, 60.0),
                     hard_z_mg: (40.0, 150.0),
-                    soft_diag: 0.08,
-                    soft_xy: 0.04,
+                    soft_diag: 0.06,
+                    soft_xy: 0.03,
                     soft_z: (0.0, 0.015),
                     nonortho: 0.005,
                     mount_yaw_deg: (1.0, 3.0),
@@ -175,7 +175,7 @@ impl Scenario {
                     drift_sigma_mg: 2.0,
                     drift_tau_s: 300.0,
                     target: ErrorTarget::PeakDeg(12.5, 14.5),
-                    max_rms_to_peak: 0.5,
+                    max_rms_to_peak: 0.52,
                 },
                 imu: ImuSpec {
                     gyro_noise_mrad_s: 1.0,
