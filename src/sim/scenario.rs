@@ -16,14 +16,15 @@ use super::vehicles::{
 /// A simulated run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Scenario {
-    /// A car on a closed ~1.2 km track near Munich, about 120 s a lap at
-    /// 8.5–10.5 m/s; hard-iron-dominated error, peak ≈ 15°.
+    /// A car on a closed 1.2 km track near Munich, 120 s a lap at
+    /// 8.8–10.9 m/s, level; raw heading error peak ≈ 15°, RMS ≈ 7°.
     CarLoop,
     /// A rover driving figure-eights near Tromsø (inclination ≈ 78°, weak
-    /// horizontal field): soft iron dominant, ≈ 1° of heading noise.
+    /// horizontal field): soft iron dominant, RMS ≈ 13°, ≈ 1° of heading noise.
     Figure8,
-    /// A quadcopter at ArduPilot's SITL home: take-off, lawnmower survey with
-    /// hover turns, landing; interference proportional to battery current.
+    /// A quadcopter at ArduPilot's SITL home: take-off, a crosshatch
+    /// lawnmower survey at 8 m/s (banked U-turns, hover turns, sideways
+    /// steps), landing; interference proportional to battery current.
     CopterSurvey,
     /// A fixed-wing at the SITL home: banked orbits (30–45°) and straight legs.
     PlaneOrbit,
