@@ -133,7 +133,7 @@ impl Tracker2 {
 
 /// A lightly damped oscillator driven by band-limited noise:
 /// ẍ = −ω²x − 2ζωẋ + f, with f a Gauss–Markov force of correlation time
-/// τf = 1/(2π·4 f₀). Road roughness on a suspension, turbulence on an
+/// τf = 1/(2π·2 f₀). Road roughness on a suspension, turbulence on an
 /// airframe. The force is smooth (not white), so the rate ẋ is too, as a
 /// real body's is: sampled at 10 Hz it still integrates to the angle.
 /// Same stepping contract as [`Tracker2`].
@@ -152,7 +152,7 @@ impl NoiseOscillator {
     /// An oscillator at `freq_hz` whose angle has standard deviation ≈ `sigma`.
     pub(crate) fn new(sigma: f64, freq_hz: f64, zeta: f64) -> Self {
         let w = std::f64::consts::TAU * freq_hz;
-        let tau_f = 1.0 / (4.0 * w);
+        let tau_f = 1.0 / (2.0 * w);
         // White forcing of intensity q² gives σx² = q²/(4ζω³); a Gauss–Markov
         // force has, near ω, the intensity 2σf²τf / (1 + ω²τf²).
         let q = sigma * (4.0 * zeta * w * w * w).sqrt();
