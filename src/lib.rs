@@ -12,6 +12,7 @@
 //!   ([`compensator::paper`]: the paper's network trained by a global EKF).
 //! - [`wavelet`]: causal sliding-window Daubechies wavelet denoiser, one per field axis.
 //! - [`config_error`]: a bad configuration value, named by key, value and what is accepted.
+//! - [`sim`]: the simulator that writes ArduPilot-like telemetry logs with SIMSTATE truth.
 //! - [`rng`]: SplitMix64, a tiny seedable PRNG for initialisation and seeded tests.
 
 pub mod angle;
@@ -19,5 +20,6 @@ pub mod compensator;
 pub mod config_error;
 pub mod distort;
 pub mod rng;
+pub mod sim;
 pub mod tlog;
 pub mod wavelet;
