@@ -34,6 +34,27 @@ impl fmt::Display for ConfigError {
 
 impl std::error::Error for ConfigError {}
 
+/// Checks `lo <= v <= hi` for the value under `key` (NaN fails).
+///
+/// # Errors
+/// The value is outside the range.
+pub fn check_range<T: PartialOrd + fmt::Display + Copy>(
+    key: &str,
+    v: T,
+    lo: T,
+    hi: T,
+) -> Result<(), ConfigError> {
+    if v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(ConfigError::new(
+            key,
+            v,
+            format!("must be between {lo} and {hi}"),
+        ))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

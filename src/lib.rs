@@ -8,18 +8,37 @@
 //!   streaming decoder and reader, writer.
 //! - [`distort`]: copies a tlog with hard- and soft-iron errors added to every magnetometer
 //!   vector, to test compensators on simulator logs.
+//! - [`telemetry`]: the boundary: MAVLink messages to typed domain samples, the boot clock.
+//! - [`heading`]: tilt compensation, magnetic heading, WMM declination.
+//! - [`align`]: attitude interpolated to the magnetometer's time.
+//! - [`gps`]: the GPS health state machine.
 //! - [`compensator`]: the compensator trait and the models behind it
 //!   ([`compensator::paper`]: the paper's network trained by a global EKF).
 //! - [`wavelet`]: causal sliding-window Daubechies wavelet denoiser, one per field axis.
-//! - [`config_error`]: a bad configuration value, named by key, value and what is accepted.
+//! - [`readiness`]: when a model has earned the right to send heading.
+//! - [`bridge`]: the sans-I/O core: message in, messages to send out.
+//! - [`replay`]: a tlog through the core, scored against truth; [`report`] and [`plot`] show it.
 //! - [`sim`]: the simulator that writes ArduPilot-like telemetry logs with SIMSTATE truth.
-//! - [`rng`]: SplitMix64, a tiny seedable PRNG for initialisation and seeded tests.
+//! - [`config`], [`config_error`]: the TOML configuration and its checks.
+//! - [`rng`]: SplitMix64, a tiny seedable PRNG for initialisation, the simulator and tests.
+//! - [`cli`]: the command line.
 
+pub mod align;
 pub mod angle;
+pub mod bridge;
+pub mod cli;
 pub mod compensator;
+pub mod config;
 pub mod config_error;
 pub mod distort;
+pub mod gps;
+pub mod heading;
+pub mod plot;
+pub mod readiness;
+pub mod replay;
+pub mod report;
 pub mod rng;
 pub mod sim;
+pub mod telemetry;
 pub mod tlog;
 pub mod wavelet;

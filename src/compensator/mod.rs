@@ -5,6 +5,7 @@
 //! evaluation harness can swap them by configuration.
 
 pub mod paper;
+pub mod raw;
 
 /// One magnetometer sample, tilt-compensated and with its context, as a
 /// compensator sees it. Angles in radians, NED / body FRD.
@@ -52,4 +53,12 @@ pub trait Compensator: Send {
     /// Learns from one sample and its reference heading (ATTITUDE.yaw while
     /// GPS is healthy).
     fn train(&mut self, x: &CompInput, reference_rad: f64) -> TrainOutcome;
+}
+
+/// The model the configuration chooses, untrained.
+pub fn build(cfg: &crate::config::CompensatorConfig) -> Box<dyn Compensator> {
+    match cfg.model {
+        crate::config::ModelKind::Raw => Box::new(raw::RawModel::default()),
+        crate::config::ModelKind::Paper => Box::new(paper::PaperNet::new(&cfg.paper)),
+    }
 }

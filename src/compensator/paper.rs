@@ -171,15 +171,7 @@ fn check_range<T: PartialOrd + std::fmt::Display + Copy>(
     lo: T,
     hi: T,
 ) -> Result<(), ConfigError> {
-    if v >= lo && v <= hi {
-        Ok(())
-    } else {
-        Err(ConfigError::new(
-            format!("{KEY}.{name}"),
-            v,
-            format!("must be between {lo} and {hi}"),
-        ))
-    }
+    crate::config_error::check_range(&format!("{KEY}.{name}"), v, lo, hi)
 }
 
 impl PaperConfig {

@@ -392,6 +392,11 @@ impl TlogReader<File> {
 }
 
 impl<R: Read> TlogReader<R> {
+    /// The source being read.
+    pub fn get_ref(&self) -> &R {
+        &self.inner
+    }
+
     pub fn new(inner: R) -> Self {
         TlogReader {
             inner,

@@ -1,0 +1,637 @@
+//! The bridge core, sans-I/O: one function takes a timestamped MAVLink message
+//! and returns the messages to send. Replay, the live link and the tests drive
+//! this same code, so what replay measures is what flies.
+//!
+//! Time inside comes from the messages (the autopilot's boot time mapped by
+//! [`BootClock`]); the record or arrival time is used only for the date (the
+//! magnetic model), for forced outage windows, and to bridge a reboot.
+
+use std::collections::VecDeque;
+
+use mavlink::dialects::ardupilotmega::{MavMessage, VISION_POSITION_ESTIMATE_DATA};
+use mavlink::MavHeader;
+
+use crate::align::{Attitude, AttitudeHistory, Lookup};
+use crate::angle;
+use crate::compensator::{self, CompInput, Compensator, Estimate};
+use crate::config::{Config, SendPolicy};
+use crate::gps::{GpsFail, GpsHealth, GpsState};
+use crate::heading::{self, EarthField};
+use crate::readiness::{NotReady, Readiness};
+use crate::telemetry::{self, BootClock, MagSample, Telemetry};
+use crate::wavelet::WaveletDenoiser;
+
+/// A message for the autopilot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Outgoing {
+    pub header: MavHeader,
+    pub msg: MavMessage,
+}
+
+/// One magnetometer sample as the core saw it: for reports, CSV and plots.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MagEvent {
+    pub t_s: f64,
+    /// Raw true heading: tilt-compensated magnetic heading plus declination.
+    pub raw_rad: f64,
+    /// The model's prediction before it learned from this sample.
+    pub compensated: Estimate,
+    /// ATTITUDE yaw interpolated to the sample's time.
+    pub reference_rad: f64,
+    pub gps: GpsState,
+    pub trained: bool,
+}
+
+/// What the core reports to an observer (replay's evaluator, the status line).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Event {
+    Mag(MagEvent),
+    /// An attitude arrived (core time, yaw).
+    Attitude {
+        t_s: f64,
+        yaw_rad: f64,
+    },
+    /// The simulator's true attitude arrived (evaluation only).
+    Truth {
+        t_s: f64,
+        yaw_rad: f64,
+    },
+    /// GPS health changed; `ready` says whether heading will be sent.
+    Gps {
+        t_s: f64,
+        state: GpsState,
+        reason: Option<GpsFail>,
+        ready: Result<(), NotReady>,
+    },
+    /// A heading was sent.
+    Sent {
+        t_s: f64,
+        yaw_rad: f64,
+        variance_rad2: f64,
+    },
+}
+
+/// Receives the core's events. The default does nothing.
+pub trait Observer {
+    fn event(&mut self, _e: &Event) {}
+}
+
+/// An observer that ignores everything.
+pub struct NoObserver;
+impl Observer for NoObserver {}
+
+/// Counts of what came in and what was done with it.
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
+pub struct Counters {
+    /// Messages from the autopilot that the bridge reads.
+    pub telemetry: u64,
+    /// Messages from other systems or components, ignored.
+    pub foreign: u64,
+    /// Messages before the autopilot was identified by its heartbeat.
+    pub before_autopilot: u64,
+    /// Magnetometer samples of the selected compass.
+    pub mag_samples: u64,
+    pub mag_skipped_no_attitude: u64,
+    pub mag_skipped_no_declination: u64,
+    pub mag_skipped_invalid: u64,
+    pub training_samples: u64,
+    pub training_rejected: u64,
+    pub sent: u64,
+    pub reboots: u32,
+}
+
+/// Carries a heading between magnetometer samples with the autopilot's yaw:
+/// it keeps the offset between the compensated magnetometer heading and
+/// ATTITUDE.yaw, smoothed with time constant `tau_s`, so the output is
+/// continuous and the magnetometer's noise is averaged.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+struct HeadingFusion {
+    tau_s: f64,
+    offset_rad: Option<f64>,
+    last_t_s: f64,
+    variance_rad2: f64,
+}
+
+impl HeadingFusion {
+    fn new(tau_s: f64) -> Self {
+        HeadingFusion {
+            tau_s,
+            offset_rad: None,
+            last_t_s: f64::NEG_INFINITY,
+            variance_rad2: 0.0,
+        }
+    }
+
+    fn update(&mut self, t_s: f64, est: &Estimate, attitude_yaw_rad: f64) {
+        let o = angle::diff(est.heading_rad, attitude_yaw_rad);
+        self.offset_rad = Some(match self.offset_rad {
+            Some(prev) if self.tau_s > 0.0 => {
+                let dt = (t_s - self.last_t_s).max(0.0);
+                let a = 1.0 - (-dt / self.tau_s).exp();
+                angle::wrap_pi(prev + a * angle::diff(o, prev))
+            }
+            _ => o,
+        });
+        self.last_t_s = t_s;
+        self.variance_rad2 = est.variance_rad2;
+    }
+
+    fn reset(&mut self) {
+        self.offset_rad = None;
+        self.last_t_s = f64::NEG_INFINITY;
+    }
+
+    /// Heading at a time when the autopilot's yaw is `attitude_yaw_rad`, with its variance.
+    fn heading(&self, t_s: f64, attitude_yaw_rad: f64) -> Option<(f64, f64)> {
+        let o = self.offset_rad?;
+        // The autopilot's yaw drifts without GPS: grow the variance with the
+        // age of the newest magnetometer sample (0.5°/s, generous for a gyro).
+        let age = (t_s - self.last_t_s).max(0.0);
+        let drift = (0.5f64.to_radians() * age).powi(2);
+        Some((
+            angle::wrap_pi(attitude_yaw_rad + o),
+            self.variance_rad2 + drift,
+        ))
+    }
+}
+
+/// A magnetometer sample waiting for an attitude that brackets it.
+#[derive(Debug, Clone, Copy)]
+struct PendingMag {
+    t_s: f64,
+    field: [f64; 3],
+}
+
+/// The sans-I/O bridge.
+pub struct Bridge {
+    cfg: Config,
+    clock: BootClock,
+    autopilot: Option<(u8, u8)>,
+    px4: bool,
+    raw_imu_seen: bool,
+    attitudes: AttitudeHistory,
+    latest_attitude: Option<telemetry::AttitudeSample>,
+    latest_attitude_t_s: f64,
+    pending: VecDeque<PendingMag>,
+    gps: GpsHealth,
+    position: Option<(f64, f64, f64)>,
+    earth: Option<(EarthField, f64, f64, f64)>,
+    current_a: Option<f64>,
+    model: Box<dyn Compensator>,
+    readiness: Readiness,
+    denoisers: Option<[WaveletDenoiser; 3]>,
+    fusion: HeadingFusion,
+    next_send_s: f64,
+    sequence: u8,
+    reset_counter: u8,
+    first_recv_us: Option<u64>,
+    recv_us: u64,
+    forced_outages: Vec<(f64, f64)>,
+    counters: Counters,
+}
+
+impl Bridge {
+    /// A fresh bridge with an untrained model.
+    pub fn new(cfg: &Config) -> Self {
+        Bridge {
+            cfg: cfg.clone(),
+            clock: BootClock::default(),
+            autopilot: (cfg.input.system_id != 0 && cfg.input.component_id != 0)
+                .then_some((cfg.input.system_id, cfg.input.component_id)),
+            px4: false,
+            raw_imu_seen: false,
+            attitudes: AttitudeHistory::new(cfg.input.max_attitude_age_s),
+            latest_attitude: None,
+            latest_attitude_t_s: f64::NEG_INFINITY,
+            pending: VecDeque::with_capacity(Self::MAX_PENDING),
+            gps: GpsHealth::new(&cfg.gps),
+            position: None,
+            earth: None,
+            current_a: None,
+            model: compensator::build(&cfg.compensator),
+            readiness: Readiness::new(&cfg.readiness),
+            // The window is checked when the config is validated.
+            denoisers: if cfg.input.wavelet {
+                let w = cfg.input.wavelet_window;
+                match (
+                    WaveletDenoiser::new(w),
+                    WaveletDenoiser::new(w),
+                    WaveletDenoiser::new(w),
+                ) {
+                    (Ok(x), Ok(y), Ok(z)) => Some([x, y, z]),
+                    _ => None,
+                }
+            } else {
+                None
+            },
+            fusion: HeadingFusion::new(cfg.output.fusion_tau_s),
+            next_send_s: f64::NEG_INFINITY,
+            sequence: 0,
+            reset_counter: 0,
+            first_recv_us: None,
+            recv_us: 0,
+            forced_outages: Vec::new(),
+            counters: Counters::default(),
+        }
+    }
+
+    const MAX_PENDING: usize = 64;
+
+    /// GPS counts as lost inside these windows (seconds from the first
+    /// record), whatever GPS_RAW_INT says: how logs with good GPS test outages.
+    pub fn set_forced_outages(&mut self, windows: Vec<(f64, f64)>) {
+        self.forced_outages = windows;
+    }
+
+    pub fn counters(&self) -> Counters {
+        Counters {
+            reboots: self.clock.reboots,
+            ..self.counters.clone()
+        }
+    }
+
+    pub fn gps_state(&self) -> GpsState {
+        self.gps.state()
+    }
+
+    pub fn readiness(&self) -> Result<(), NotReady> {
+        self.readiness.verdict()
+    }
+
+    /// RMS of the recent pre-update innovations, degrees.
+    pub fn innovation_rms_deg(&self) -> Option<f64> {
+        self.readiness.innovation_rms_rad().map(f64::to_degrees)
+    }
+
+    pub fn model_name(&self) -> &'static str {
+        self.model.name()
+    }
+
+    /// Seconds from the first record to `recv_us`.
+    pub fn log_time_s(&self, recv_us: u64) -> f64 {
+        recv_us.saturating_sub(self.first_recv_us.unwrap_or(recv_us)) as f64 * 1e-6
+    }
+
+    /// Core time now (the newest message time).
+    pub fn now_s(&self) -> f64 {
+        self.clock.now_s()
+    }
+
+    fn forced(&self) -> bool {
+        let s = self.log_time_s(self.recv_us);
+        self.forced_outages.iter().any(|&(a, b)| s >= a && s < b)
+    }
+
+    /// Feeds one message received at `recv_us` (UNIX µs: the tlog record time
+    /// or the arrival time) and appends what should be sent to `out`.
+    pub fn handle(
+        &mut self,
+        recv_us: u64,
+        header: &MavHeader,
+        msg: &MavMessage,
+        out: &mut Vec<Outgoing>,
+        obs: &mut dyn Observer,
+    ) {
+        self.first_recv_us.get_or_insert(recv_us);
+        self.recv_us = recv_us;
+        let Some(tel) = telemetry::from_mavlink(header, msg) else {
+            return;
+        };
+        if let Telemetry::Heartbeat(hb) = &tel {
+            if self.autopilot.is_none()
+                && hb.is_autopilot
+                && (self.cfg.input.system_id == 0 || self.cfg.input.system_id == hb.system_id)
+                && (self.cfg.input.component_id == 0
+                    || self.cfg.input.component_id == hb.component_id)
+            {
+                self.autopilot = Some((hb.system_id, hb.component_id));
+                self.px4 = hb.is_px4;
+            }
+        }
+        match self.autopilot {
+            None => {
+                self.counters.before_autopilot += 1;
+                return;
+            }
+            Some((s, c)) if header.system_id != s as u32 || header.component_id != c => {
+                self.counters.foreign += 1;
+                return;
+            }
+            Some(_) => {}
+        }
+        self.counters.telemetry += 1;
+        match tel {
+            Telemetry::Heartbeat(_) => {}
+            Telemetry::Attitude(a) => self.on_attitude(a, obs),
+            Telemetry::Mag(m) => self.on_mag(m, obs),
+            Telemetry::Gps(g) => {
+                let forced = self.forced();
+                let was = self.gps.state();
+                let verdict = self.gps.on_report(self.clock.now_s(), &g, forced);
+                if g.fix_type >= 2 && (g.lat_deg != 0.0 || g.lon_deg != 0.0) {
+                    self.position = Some((g.lat_deg, g.lon_deg, g.alt_m));
+                }
+                self.gps_changed(was, verdict.err(), obs);
+            }
+            Telemetry::Position(p) => {
+                if p.lat_deg != 0.0 || p.lon_deg != 0.0 {
+                    self.position = Some((p.lat_deg, p.lon_deg, p.alt_m));
+                }
+            }
+            Telemetry::Battery { current_a } => self.current_a = Some(current_a),
+            Telemetry::Truth(t) => obs.event(&Event::Truth {
+                t_s: self.clock.now_s(),
+                yaw_rad: t.yaw_rad,
+            }),
+        }
+        let was = self.gps.state();
+        let reason = self.gps.on_time(self.clock.now_s(), self.forced());
+        self.gps_changed(was, reason, obs);
+        self.maybe_send(out, obs);
+    }
+
+    fn gps_changed(&mut self, was: GpsState, reason: Option<GpsFail>, obs: &mut dyn Observer) {
+        let now = self.gps.state();
+        if now == was {
+            return;
+        }
+        let ready = self.readiness.verdict();
+        let t_s = self.clock.now_s();
+        match (now, &ready) {
+            (GpsState::Lost, Ok(())) => {
+                tracing::info!(t_s, ?reason, "GPS lost: sending compensated heading");
+            }
+            (GpsState::Lost, Err(why)) => {
+                tracing::warn!(
+                    t_s,
+                    ?reason,
+                    "GPS lost: no heading output, model not ready: {why}"
+                );
+            }
+            (GpsState::Healthy, _) => tracing::info!(t_s, "GPS healthy: training"),
+            _ => {}
+        }
+        if now == GpsState::Healthy {
+            // Output stops; the next outage starts sending at once.
+            self.next_send_s = f64::NEG_INFINITY;
+        }
+        obs.event(&Event::Gps {
+            t_s,
+            state: now,
+            reason,
+            ready,
+        });
+    }
+
+    fn on_attitude(&mut self, a: telemetry::AttitudeSample, obs: &mut dyn Observer) {
+        let t_s = self.clock.map(a.boot_s, self.recv_us);
+        if ![a.roll_rad, a.pitch_rad, a.yaw_rad]
+            .iter()
+            .all(|v| v.is_finite())
+        {
+            return;
+        }
+        self.attitudes.push(Attitude {
+            t_s,
+            roll_rad: a.roll_rad,
+            pitch_rad: a.pitch_rad,
+            yaw_rad: a.yaw_rad,
+        });
+        self.latest_attitude = Some(a);
+        self.latest_attitude_t_s = t_s;
+        obs.event(&Event::Attitude {
+            t_s,
+            yaw_rad: a.yaw_rad,
+        });
+        self.drain_pending(false, obs);
+    }
+
+    fn on_mag(&mut self, m: MagSample, obs: &mut dyn Observer) {
+        if m.compass == telemetry::CompassId::RawImu {
+            self.raw_imu_seen = true;
+        }
+        if !telemetry::compass_matches(
+            self.cfg.input.compass,
+            m.compass,
+            self.px4,
+            self.raw_imu_seen,
+        ) {
+            return;
+        }
+        self.counters.mag_samples += 1;
+        let t_s = match m.boot_s {
+            Some(b) => self.clock.map(b, self.recv_us),
+            None => self.clock.now_s(),
+        };
+        if !m.field_body_mgauss.iter().all(|v| v.is_finite()) {
+            self.counters.mag_skipped_invalid += 1;
+            return;
+        }
+        let mut field = m.field_body_mgauss;
+        if let Some(d) = self.denoisers.as_mut() {
+            for (v, den) in field.iter_mut().zip(d.iter_mut()) {
+                *v = den.push(*v);
+            }
+        }
+        if self.pending.len() == Self::MAX_PENDING {
+            self.drain_pending(true, obs);
+        }
+        self.pending.push_back(PendingMag { t_s, field });
+        self.drain_pending(false, obs);
+    }
+
+    /// Processes waiting samples that an attitude now brackets; with `force`,
+    /// or once a sample has waited longer than the allowed attitude age, the
+    /// newest attitude is used if it is recent enough, else the sample is skipped.
+    fn drain_pending(&mut self, force: bool, obs: &mut dyn Observer) {
+        let max_age = self.cfg.input.max_attitude_age_s;
+        while let Some(p) = self.pending.front().copied() {
+            let waited_out = force || self.clock.now_s() - p.t_s > max_age;
+            let att = match self.attitudes.at(p.t_s) {
+                Lookup::Found(a) => Some(a),
+                Lookup::NotYet if waited_out => self.attitudes.nearest_recent(p.t_s),
+                Lookup::NotYet => return,
+                Lookup::TooOld => None,
+            };
+            self.pending.pop_front();
+            match att {
+                Some(a) => self.process_mag(p, a, obs),
+                None => self.counters.mag_skipped_no_attitude += 1,
+            }
+        }
+    }
+
+    fn earth_field(&mut self) -> Option<EarthField> {
+        let (lat, lon, alt) = self.position?;
+        let unix_s = self.recv_us as f64 * 1e-6;
+        let stale = match &self.earth {
+            None => true,
+            Some((_, elat, elon, eunix)) => {
+                heading::distance_m(*elat, *elon, lat, lon) > 5_000.0
+                    || (unix_s - eunix).abs() > 30.0 * 86_400.0
+            }
+        };
+        if stale {
+            if let Some(f) = heading::earth_field(lat, lon, alt, unix_s) {
+                if f.date_clamped && self.earth.is_none() {
+                    tracing::info!(
+                        "log date outside the World Magnetic Model's validity: date clamped"
+                    );
+                }
+                self.earth = Some((f, lat, lon, unix_s));
+            }
+        }
+        self.earth.as_ref().map(|e| e.0)
+    }
+
+    fn process_mag(&mut self, p: PendingMag, att: Attitude, obs: &mut dyn Observer) {
+        let declination = match self.cfg.heading.declination_deg {
+            Some(d) => d.to_radians(),
+            None => match self.earth_field() {
+                Some(f) => f.declination_rad,
+                None => {
+                    self.counters.mag_skipped_no_declination += 1;
+                    return;
+                }
+            },
+        };
+        let raw = angle::wrap_pi(
+            heading::magnetic_heading(p.field, att.roll_rad, att.pitch_rad) + declination,
+        );
+        if !raw.is_finite() {
+            self.counters.mag_skipped_invalid += 1;
+            return;
+        }
+        let x = CompInput {
+            t_s: p.t_s,
+            raw_heading_rad: raw,
+            roll_rad: att.roll_rad,
+            pitch_rad: att.pitch_rad,
+            field_body_mgauss: p.field,
+            current_a: self.current_a,
+        };
+        let compensated = self.model.predict(&x);
+        let gps = self.gps.state();
+        let trained = gps == GpsState::Healthy;
+        if trained {
+            let outcome = self.model.train(&x, att.yaw_rad);
+            if outcome.accepted {
+                self.counters.training_samples += 1;
+                self.readiness.record(att.yaw_rad, outcome.innovation_rad);
+            } else {
+                self.counters.training_rejected += 1;
+            }
+        }
+        self.fusion.update(p.t_s, &compensated, att.yaw_rad);
+        obs.event(&Event::Mag(MagEvent {
+            t_s: p.t_s,
+            raw_rad: raw,
+            compensated,
+            reference_rad: att.yaw_rad,
+            gps,
+            trained,
+        }));
+    }
+
+    fn maybe_send(&mut self, out: &mut Vec<Outgoing>, obs: &mut dyn Observer) {
+        let gps = self.gps.state();
+        let wanted = match self.cfg.output.send {
+            SendPolicy::Always => true,
+            SendPolicy::Outage => gps != GpsState::Healthy,
+        };
+        if !wanted || self.readiness.verdict().is_err() {
+            return;
+        }
+        let now = self.clock.now_s();
+        if now < self.next_send_s {
+            return;
+        }
+        let Some(att) = self.latest_attitude else {
+            return;
+        };
+        // The newest attitude, carried to now with its yaw rate.
+        let dt = (now - self.latest_attitude_t_s).clamp(0.0, self.cfg.input.max_attitude_age_s);
+        let yaw_now = angle::wrap_pi(att.yaw_rad + att.yaw_rate_rad_s * dt);
+        let Some((yaw, var)) = self.fusion.heading(now, yaw_now) else {
+            return;
+        };
+        let period = 1.0 / self.cfg.output.rate_hz;
+        self.next_send_s = if now - self.next_send_s > period {
+            now + period
+        } else {
+            self.next_send_s + period
+        };
+        let Some((sys, _)) = self.autopilot else {
+            return;
+        };
+        let boot_us = (self.clock.to_boot_s(now).max(0.0) * 1e6) as u64;
+        out.push(Outgoing {
+            header: MavHeader {
+                system_id: sys as u32,
+                component_id: self.cfg.output.component_id,
+                sequence: self.sequence,
+            },
+            msg: vision_position_estimate(
+                boot_us,
+                att.roll_rad,
+                att.pitch_rad,
+                yaw,
+                var,
+                self.reset_counter,
+            ),
+        });
+        self.sequence = self.sequence.wrapping_add(1);
+        self.counters.sent += 1;
+        obs.event(&Event::Sent {
+            t_s: now,
+            yaw_rad: yaw,
+            variance_rad2: var,
+        });
+    }
+
+    /// Forgets the learned model (a reset): the heading may jump, so the
+    /// reset counter the autopilot sees moves on.
+    pub fn reset_model(&mut self) {
+        self.model = compensator::build(&self.cfg.compensator);
+        self.readiness = Readiness::new(&self.cfg.readiness);
+        self.fusion.reset();
+        self.reset_counter = self.reset_counter.wrapping_add(1);
+    }
+}
+
+/// Position variance sent: the bridge knows no position, so a large finite
+/// one (10 m standard deviation) that no autopilot will lean on.
+const POSITION_VARIANCE_M2: f32 = 100.0;
+/// Roll and pitch come from the autopilot's own ATTITUDE; (1°)² says so.
+const TILT_VARIANCE_RAD2: f32 = 3.046e-4;
+
+/// VISION_POSITION_ESTIMATE carrying a heading: finite position (0, 0, 0)
+/// because ArduPilot drops a sample with NaN position, yaw variance at index 20
+/// of the upper-triangular 6×6 pose covariance.
+pub fn vision_position_estimate(
+    usec: u64,
+    roll_rad: f64,
+    pitch_rad: f64,
+    yaw_rad: f64,
+    yaw_variance_rad2: f64,
+    reset_counter: u8,
+) -> MavMessage {
+    let mut covariance = [0f32; 21];
+    covariance[0] = POSITION_VARIANCE_M2; // x x
+    covariance[6] = POSITION_VARIANCE_M2; // y y
+    covariance[11] = POSITION_VARIANCE_M2; // z z
+    covariance[15] = TILT_VARIANCE_RAD2; // roll roll
+    covariance[18] = TILT_VARIANCE_RAD2; // pitch pitch
+    covariance[20] = yaw_variance_rad2 as f32; // yaw yaw
+    MavMessage::VISION_POSITION_ESTIMATE(VISION_POSITION_ESTIMATE_DATA {
+        usec,
+        x: 0.0,
+        y: 0.0,
+        z: 0.0,
+        roll: roll_rad as f32,
+        pitch: pitch_rad as f32,
+        yaw: yaw_rad as f32,
+        covariance,
+        reset_counter,
+    })
+}

@@ -1,0 +1,325 @@
+//! Configuration: one TOML file, every key optional (defaults are those of
+//! `config/default.toml`, which is embedded in the binary). Values are checked
+//! once, at load, and a bad one is reported as `FILE: key = value: accepted`.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::compensator::paper::PaperConfig;
+pub use crate::config_error::{check_range, ConfigError};
+use crate::wavelet::WaveletDenoiser;
+
+/// The configuration shipped with the binary.
+pub const DEFAULT_TOML: &str = include_str!("../config/default.toml");
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub input: InputConfig,
+    pub heading: HeadingConfig,
+    pub gps: GpsConfig,
+    pub compensator: CompensatorConfig,
+    pub readiness: ReadinessConfig,
+    pub output: OutputConfig,
+}
+
+/// Which magnetometer the bridge reads.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum CompassSource {
+    /// RAW_IMU when the autopilot sends a non-zero field there, else HIGHRES_IMU (PX4).
+    #[default]
+    Auto,
+    RawImu,
+    ScaledImu2,
+    ScaledImu3,
+    HighresImu,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct InputConfig {
+    pub compass: CompassSource,
+    /// The autopilot's system id; 0 adopts the first autopilot heartbeat.
+    pub system_id: u8,
+    /// The autopilot's component id; 0 adopts the one of that heartbeat.
+    pub component_id: u8,
+    /// A magnetometer sample whose nearest attitude is older than this is skipped.
+    pub max_attitude_age_s: f64,
+    /// The paper's causal wavelet denoising of the field (3-level Daubechies).
+    pub wavelet: bool,
+    pub wavelet_window: usize,
+}
+
+impl Default for InputConfig {
+    fn default() -> Self {
+        InputConfig {
+            compass: CompassSource::Auto,
+            system_id: 0,
+            component_id: 0,
+            max_attitude_age_s: 0.6,
+            wavelet: false,
+            wavelet_window: 32,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct HeadingConfig {
+    /// A fixed declination (degrees, east positive) that overrides the World Magnetic Model.
+    pub declination_deg: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct GpsConfig {
+    /// Seconds of passing reports before GPS counts as healthy (EKF3: 10 s).
+    pub healthy_after_s: f64,
+    /// Seconds of message time without GPS_RAW_INT before GPS counts as lost.
+    pub timeout_s: f64,
+    pub min_fix_type: u8,
+    pub min_satellites: u8,
+    pub max_hdop: f64,
+    pub max_h_acc_m: f64,
+    pub max_vel_acc_m_s: f64,
+}
+
+impl Default for GpsConfig {
+    fn default() -> Self {
+        GpsConfig {
+            healthy_after_s: 10.0,
+            timeout_s: 1.5,
+            min_fix_type: 3,
+            min_satellites: 6,
+            max_hdop: 2.5,
+            max_h_acc_m: 5.0,
+            max_vel_acc_m_s: 1.0,
+        }
+    }
+}
+
+/// The compensator models a config can choose.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelKind {
+    /// The raw heading, uncompensated (a baseline).
+    Raw,
+    /// The paper's network: heading in, heading out, trained by a global EKF.
+    #[default]
+    Paper,
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CompensatorConfig {
+    pub model: ModelKind,
+    pub paper: PaperConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReadinessConfig {
+    /// Training samples needed before output.
+    pub min_samples: u32,
+    /// Of the twelve 30° heading sectors, how many must have been trained.
+    pub min_sectors: u8,
+    /// Samples a sector needs to count as seen.
+    pub samples_per_sector: u32,
+    /// RMS of the recent pre-update innovations must be below this.
+    pub max_innovation_rms_deg: f64,
+    /// How many recent innovations the RMS is taken over.
+    pub window: u32,
+}
+
+impl Default for ReadinessConfig {
+    fn default() -> Self {
+        ReadinessConfig {
+            min_samples: 150,
+            min_sectors: 8,
+            samples_per_sector: 3,
+            max_innovation_rms_deg: 5.0,
+            window: 100,
+        }
+    }
+}
+
+/// When heading is sent.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum SendPolicy {
+    /// Only while GPS is not healthy (and the model is ready).
+    #[default]
+    Outage,
+    /// Whenever the model is ready.
+    Always,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct OutputConfig {
+    /// VISION_POSITION_ESTIMATE rate, Hz of message time.
+    pub rate_hz: f64,
+    pub send: SendPolicy,
+    /// Our component id (197: MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY).
+    pub component_id: u8,
+    /// Time constant of the filter that fuses successive compensated
+    /// magnetometer headings with the autopilot's short-term yaw change; 0
+    /// carries the latest sample forward alone.
+    pub fusion_tau_s: f64,
+}
+
+impl Default for OutputConfig {
+    fn default() -> Self {
+        OutputConfig {
+            rate_hz: 10.0,
+            send: SendPolicy::Outage,
+            component_id: 197,
+            fusion_tau_s: 1.0,
+        }
+    }
+}
+
+/// A config file that could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigLoadError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("{path}: {source}")]
+    Value { path: PathBuf, source: ConfigError },
+}
+
+impl Config {
+    /// The embedded defaults.
+    pub fn embedded() -> Config {
+        // The embedded file is tested to parse and validate (see the tests below).
+        Self::from_toml_str(DEFAULT_TOML, Path::new("config/default.toml")).unwrap_or_default()
+    }
+
+    /// Reads and checks a config file.
+    ///
+    /// # Errors
+    /// The file cannot be read, does not parse, has an unknown key, or a value is out of range.
+    pub fn load(path: &Path) -> Result<Config, ConfigLoadError> {
+        if path.is_dir() {
+            return Err(ConfigLoadError::Parse {
+                path: path.to_owned(),
+                message: "is a directory, expected a TOML file".into(),
+            });
+        }
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigLoadError::Io {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::from_toml_str(&text, path)
+    }
+
+    /// Parses and checks TOML text; `path` names it in errors.
+    ///
+    /// # Errors
+    /// As [`Config::load`].
+    pub fn from_toml_str(text: &str, path: &Path) -> Result<Config, ConfigLoadError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| ConfigLoadError::Parse {
+            path: path.to_owned(),
+            message: e.to_string().trim().replace('\n', " "),
+        })?;
+        cfg.validate().map_err(|source| ConfigLoadError::Value {
+            path: path.to_owned(),
+            source,
+        })?;
+        Ok(cfg)
+    }
+
+    /// Checks every value against its accepted range.
+    ///
+    /// # Errors
+    /// The first value out of range.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let i = &self.input;
+        check_range("input.max_attitude_age_s", i.max_attitude_age_s, 0.01, 10.0)?;
+        if let Err(e) = WaveletDenoiser::new(i.wavelet_window) {
+            return Err(ConfigError {
+                key: "input.wavelet_window".into(),
+                ..e
+            });
+        }
+        if let Some(d) = self.heading.declination_deg {
+            check_range("heading.declination_deg", d, -180.0, 180.0)?;
+        }
+        let g = &self.gps;
+        check_range("gps.healthy_after_s", g.healthy_after_s, 0.0, 600.0)?;
+        check_range("gps.timeout_s", g.timeout_s, 0.1, 60.0)?;
+        check_range("gps.min_fix_type", g.min_fix_type as f64, 2.0, 6.0)?;
+        check_range("gps.min_satellites", g.min_satellites as f64, 0.0, 64.0)?;
+        check_range("gps.max_hdop", g.max_hdop, 0.5, 100.0)?;
+        check_range("gps.max_h_acc_m", g.max_h_acc_m, 0.01, 1000.0)?;
+        check_range("gps.max_vel_acc_m_s", g.max_vel_acc_m_s, 0.01, 100.0)?;
+        self.compensator.paper.validate()?;
+        let r = &self.readiness;
+        check_range("readiness.min_samples", r.min_samples as f64, 1.0, 1e7)?;
+        check_range("readiness.min_sectors", r.min_sectors as f64, 0.0, 12.0)?;
+        check_range(
+            "readiness.samples_per_sector",
+            r.samples_per_sector as f64,
+            1.0,
+            1e6,
+        )?;
+        check_range(
+            "readiness.max_innovation_rms_deg",
+            r.max_innovation_rms_deg,
+            0.01,
+            90.0,
+        )?;
+        check_range("readiness.window", r.window as f64, 1.0, 100_000.0)?;
+        let o = &self.output;
+        check_range("output.rate_hz", o.rate_hz, 1.0, 50.0)?;
+        check_range("output.component_id", o.component_id as f64, 1.0, 255.0)?;
+        check_range("output.fusion_tau_s", o.fusion_tau_s, 0.0, 60.0)?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn embedded_default_parses_and_equals_the_code_defaults() {
+        let cfg = Config::from_toml_str(DEFAULT_TOML, Path::new("config/default.toml")).unwrap();
+        assert_eq!(cfg, Config::default());
+    }
+
+    #[test]
+    fn out_of_range_value_names_file_key_value_and_range() {
+        let e = Config::from_toml_str("[output]\nrate_hz = -3\n", Path::new("config/x.toml"))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "config/x.toml: output.rate_hz = -3: must be between 1 and 50"
+        );
+    }
+
+    #[test]
+    fn unknown_key_is_an_error_naming_it() {
+        let e = Config::from_toml_str("[output]\nrat_hz = 5\n", Path::new("c.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("c.toml: "), "{e}");
+        assert!(e.contains("rat_hz"), "{e}");
+    }
+
+    #[test]
+    fn enum_values_are_checked() {
+        let e = Config::from_toml_str("[output]\nsend = \"never\"\n", Path::new("c.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("never") && e.contains("outage"), "{e}");
+    }
+}

@@ -1,0 +1,257 @@
+//! GPS health, as a state machine that mirrors ArduPilot EKF3's GPS checks.
+//!
+//! Healthy needs `healthy_after_s` of passing reports; the first failing report,
+//! a forced outage, or `timeout_s` without a report makes it lost at once.
+
+use crate::config::GpsConfig;
+use crate::telemetry::GpsReport;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GpsState {
+    /// Never been healthy yet (start-up).
+    Acquiring,
+    Healthy,
+    /// Was healthy, is not now: an outage.
+    Lost,
+}
+
+impl GpsState {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            GpsState::Acquiring => "acquiring",
+            GpsState::Healthy => "healthy",
+            GpsState::Lost => "lost",
+        }
+    }
+}
+
+/// Why a report did not pass, for logs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum GpsFail {
+    Fix(u8),
+    Satellites(u8),
+    Hdop(f64),
+    HorizontalAccuracy(f64),
+    SpeedAccuracy(f64),
+    Forced,
+    Timeout,
+}
+
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct GpsHealth {
+    cfg: GpsConfig,
+    state: GpsState,
+    /// Core time since which every report has passed.
+    passing_since_s: Option<f64>,
+    last_report_s: Option<f64>,
+}
+
+impl GpsHealth {
+    pub fn new(cfg: &GpsConfig) -> Self {
+        GpsHealth {
+            cfg: cfg.clone(),
+            state: GpsState::Acquiring,
+            passing_since_s: None,
+            last_report_s: None,
+        }
+    }
+
+    pub fn state(&self) -> GpsState {
+        self.state
+    }
+
+    /// The checks one report must pass (EKF3's, where the field is reported).
+    pub fn check(&self, r: &GpsReport) -> Result<(), GpsFail> {
+        let c = &self.cfg;
+        if r.fix_type < c.min_fix_type {
+            return Err(GpsFail::Fix(r.fix_type));
+        }
+        if let Some(s) = r.satellites {
+            if s < c.min_satellites {
+                return Err(GpsFail::Satellites(s));
+            }
+        }
+        if let Some(h) = r.hdop {
+            if !(h <= c.max_hdop) {
+                return Err(GpsFail::Hdop(h));
+            }
+        }
+        if let Some(a) = r.h_acc_m {
+            if !(a <= c.max_h_acc_m) {
+                return Err(GpsFail::HorizontalAccuracy(a));
+            }
+        }
+        if let Some(a) = r.vel_acc_m_s {
+            if !(a <= c.max_vel_acc_m_s) {
+                return Err(GpsFail::SpeedAccuracy(a));
+            }
+        }
+        Ok(())
+    }
+
+    fn fail(&mut self) {
+        self.passing_since_s = None;
+        if self.state == GpsState::Healthy {
+            self.state = GpsState::Lost;
+        }
+    }
+
+    /// Feeds one GPS_RAW_INT at core time `t_s`; `forced` marks a forced outage.
+    /// Returns the verdict on the report.
+    pub fn on_report(&mut self, t_s: f64, r: &GpsReport, forced: bool) -> Result<(), GpsFail> {
+        self.last_report_s = Some(t_s);
+        let verdict = if forced {
+            Err(GpsFail::Forced)
+        } else {
+            self.check(r)
+        };
+        match verdict {
+            Ok(()) => {
+                let since = *self.passing_since_s.get_or_insert(t_s);
+                if t_s - since >= self.cfg.healthy_after_s {
+                    self.state = GpsState::Healthy;
+                }
+            }
+            Err(_) => self.fail(),
+        }
+        verdict
+    }
+
+    /// Advances time without a report: a timeout or a forced outage makes GPS lost.
+    pub fn on_time(&mut self, now_s: f64, forced: bool) -> Option<GpsFail> {
+        if forced {
+            if self.state == GpsState::Healthy || self.passing_since_s.is_some() {
+                self.fail();
+            }
+            return Some(GpsFail::Forced);
+        }
+        match self.last_report_s {
+            Some(last) if now_s - last > self.cfg.timeout_s => {
+                self.fail();
+                Some(GpsFail::Timeout)
+            }
+            _ => None,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn good() -> GpsReport {
+        GpsReport {
+            boot_s: None,
+            fix_type: 3,
+            satellites: Some(12),
+            hdop: Some(0.9),
+            h_acc_m: Some(1.2),
+            vel_acc_m_s: Some(0.2),
+            lat_deg: 0.0,
+            lon_deg: 0.0,
+            alt_m: 0.0,
+        }
+    }
+
+    fn feed(g: &mut GpsHealth, from: f64, to: f64, r: &GpsReport) {
+        let mut t = from;
+        while t <= to + 1e-9 {
+            g.on_report(t, r, false).ok();
+            g.on_time(t, false);
+            t += 0.2;
+        }
+    }
+
+    #[test]
+    fn given_good_reports_when_ten_seconds_pass_then_healthy() {
+        let mut g = GpsHealth::new(&GpsConfig::default());
+        feed(&mut g, 0.0, 9.8, &good());
+        assert_eq!(g.state(), GpsState::Acquiring);
+        feed(&mut g, 10.0, 10.0, &good());
+        assert_eq!(g.state(), GpsState::Healthy);
+    }
+
+    #[test]
+    fn given_healthy_when_one_report_fails_then_lost_at_once() {
+        let mut g = GpsHealth::new(&GpsConfig::default());
+        feed(&mut g, 0.0, 12.0, &good());
+        let bad = GpsReport {
+            fix_type: 1,
+            ..good()
+        };
+        assert_eq!(g.on_report(12.2, &bad, false), Err(GpsFail::Fix(1)));
+        assert_eq!(g.state(), GpsState::Lost);
+        // Healthy again only after another ten seconds of passing reports.
+        feed(&mut g, 12.4, 22.2, &good());
+        assert_eq!(g.state(), GpsState::Lost);
+        feed(&mut g, 22.4, 22.6, &good());
+        assert_eq!(g.state(), GpsState::Healthy);
+    }
+
+    #[test]
+    fn each_check_fails_on_its_own() {
+        let g = GpsHealth::new(&GpsConfig::default());
+        assert!(g
+            .check(&GpsReport {
+                satellites: Some(5),
+                ..good()
+            })
+            .is_err());
+        assert!(g
+            .check(&GpsReport {
+                satellites: None,
+                ..good()
+            })
+            .is_ok());
+        assert!(g
+            .check(&GpsReport {
+                hdop: Some(2.6),
+                ..good()
+            })
+            .is_err());
+        assert!(g
+            .check(&GpsReport {
+                hdop: Some(f64::NAN),
+                ..good()
+            })
+            .is_err());
+        assert!(g
+            .check(&GpsReport {
+                h_acc_m: Some(5.1),
+                ..good()
+            })
+            .is_err());
+        assert!(g
+            .check(&GpsReport {
+                vel_acc_m_s: Some(1.1),
+                ..good()
+            })
+            .is_err());
+        assert!(g
+            .check(&GpsReport {
+                h_acc_m: None,
+                vel_acc_m_s: None,
+                ..good()
+            })
+            .is_ok());
+    }
+
+    #[test]
+    fn given_healthy_when_reports_stop_then_lost_after_the_timeout() {
+        let mut g = GpsHealth::new(&GpsConfig::default());
+        feed(&mut g, 0.0, 12.0, &good());
+        assert_eq!(g.on_time(13.4, false), None);
+        assert_eq!(g.state(), GpsState::Healthy);
+        assert_eq!(g.on_time(13.6, false), Some(GpsFail::Timeout));
+        assert_eq!(g.state(), GpsState::Lost);
+    }
+
+    #[test]
+    fn forced_outage_overrides_good_reports() {
+        let mut g = GpsHealth::new(&GpsConfig::default());
+        feed(&mut g, 0.0, 12.0, &good());
+        assert_eq!(g.on_report(12.2, &good(), true), Err(GpsFail::Forced));
+        assert_eq!(g.state(), GpsState::Lost);
+    }
+}
