@@ -1,0 +1,361 @@
+//! Replay on the bundled logs: exact counts, accuracy bounds, and the output
+//! rules (nothing before readiness, nothing while GPS is healthy, outages
+//! detected at once).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use magbridge::angle;
+use magbridge::config::Config;
+use magbridge::replay::{replay, ReplayOptions};
+use magbridge::tlog::TlogReader;
+use mavlink::dialects::ardupilotmega::{GpsFixType, MavMessage};
+
+fn log(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("sitl-logs")
+        .join(name)
+}
+
+fn run(name: &str, outages: &[(f64, f64)]) -> magbridge::report::Report {
+    let opts = ReplayOptions {
+        outages: outages.to_vec(),
+        ..Default::default()
+    };
+    match replay(&Config::embedded(), &log(name), &opts) {
+        Ok(r) => r,
+        Err(e) => panic!("{e}"),
+    }
+}
+
+/// (file, records, skipped bytes, CRC errors, magnetometer samples, training samples, headings sent)
+/// with the default configuration and no forced outage.
+const GOLDEN: &[(&str, u64, u64, u64, u64, u64, u64)] = &[
+    (
+        "ardusub_bluerov_gpsdrop_2023-05-04.tlog",
+        35912,
+        315,
+        4,
+        526,
+        120,
+        0,
+    ),
+    ("car-loop_seed1.tlog", 25200, 0, 0, 6000, 5899, 0),
+    ("car-loop_seed2_gpsloss.tlog", 25200, 0, 0, 6000, 4899, 1000),
+    (
+        "codelever_copter_2013-10-13_1658.tlog",
+        16187,
+        0,
+        0,
+        662,
+        484,
+        0,
+    ),
+    (
+        "codelever_copter_2013-10-13_1831.tlog",
+        13382,
+        0,
+        0,
+        490,
+        357,
+        0,
+    ),
+    ("copter-survey_seed1.tlog", 49800, 0, 0, 30000, 29495, 0),
+    ("figure8_seed1.tlog", 46200, 0, 0, 15000, 14749, 0),
+    ("plane-orbit_seed1.tlog", 46200, 0, 0, 15000, 14749, 0),
+];
+
+#[test]
+fn every_bundled_log_replays_with_exact_counts() {
+    let mut bundled: Vec<String> = std::fs::read_dir(log(""))
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".tlog"))
+        .collect();
+    bundled.sort();
+    let golden: Vec<&str> = GOLDEN.iter().map(|g| g.0).collect();
+    assert_eq!(bundled, golden, "every file in sitl-logs/ has a golden row");
+    for &(name, records, skipped, crc, mags, trained, sent) in GOLDEN {
+        let r = run(name, &[]);
+        let got = (
+            r.messages,
+            r.skipped_bytes,
+            r.crc_errors,
+            r.mag_samples,
+            r.training_samples,
+            r.sent.get("VISION_POSITION_ESTIMATE").copied().unwrap_or(0),
+        );
+        assert_eq!(got, (records, skipped, crc, mags, trained, sent), "{name}");
+    }
+}
+
+#[test]
+fn car_loop_outage_after_four_laps_meets_the_paper() {
+    let r = run("car-loop_seed1.tlog", &[(480.0, 600.0)]);
+    let e = &r.heading_error_deg;
+    let raw = e.raw.outage.rms.unwrap();
+    let comp = e.compensated.outage.rms.unwrap();
+    let comp_max = e.compensated.outage.max_abs.unwrap();
+    let sent = r.sent_heading_error_deg.summary;
+    assert!(raw >= 5.0, "raw outage RMS {raw}");
+    assert!(
+        comp <= 1.0 && comp_max <= 3.0,
+        "compensated {comp} / {comp_max}"
+    );
+    assert!(
+        sent.rms.unwrap() <= 1.0 && sent.max_abs.unwrap() <= 3.0,
+        "{sent:?}"
+    );
+    assert_eq!(r.truth, "simstate");
+    // 10 Hz of message time through the whole 120 s window.
+    assert!(sent.n >= 1190, "{}", sent.n);
+}
+
+#[test]
+fn car_loop_outage_after_two_laps() {
+    let r = run("car-loop_seed1.tlog", &[(250.0, 370.0)]);
+    let comp = r.heading_error_deg.compensated.outage;
+    let sent = r.sent_heading_error_deg.summary;
+    assert!(r.heading_error_deg.raw.outage.rms.unwrap() >= 5.0);
+    assert!(
+        comp.rms.unwrap() <= 1.0 && comp.max_abs.unwrap() <= 3.0,
+        "{comp:?}"
+    );
+    assert!(sent.rms.unwrap() <= 1.0, "{sent:?}");
+}
+
+#[test]
+fn no_output_before_readiness_and_the_report_says_why() {
+    // At 20 s GPS has been healthy for 10 s at most: the model cannot be ready.
+    let r = run("car-loop_seed1.tlog", &[(20.0, 60.0), (480.0, 600.0)]);
+    assert_eq!(r.outages.len(), 2);
+    let early = &r.outages[0];
+    assert!(!early.ready);
+    assert_eq!(early.sent, 0);
+    let why = early.not_ready_reason.as_deref().unwrap();
+    assert!(why.contains("training samples"), "{why}");
+    assert!(r.outages[1].ready && r.outages[1].sent > 1000);
+}
+
+#[test]
+fn nothing_is_sent_while_gps_is_healthy() {
+    let r = run("car-loop_seed1.tlog", &[]);
+    assert!(r.outages.is_empty());
+    assert!(r.sent.is_empty(), "{:?}", r.sent);
+    assert!(r.time_to_ready_s.unwrap() < 120.0);
+}
+
+/// Seconds from the first record of the first GPS_RAW_INT without a 3D fix.
+fn first_failing_gps(name: &str) -> f64 {
+    let mut first = None;
+    for rec in TlogReader::open(log(name)).unwrap() {
+        let rec = rec.unwrap();
+        let t0 = *first.get_or_insert(rec.time_usec);
+        if let Ok(MavMessage::GPS_RAW_INT(g)) = rec.frame.parse() {
+            if g.fix_type == GpsFixType::GPS_FIX_TYPE_NO_FIX {
+                return (rec.time_usec - t0) as f64 * 1e-6;
+            }
+        }
+    }
+    panic!("{name}: no failing GPS_RAW_INT");
+}
+
+#[test]
+fn a_real_gps_loss_in_the_log_is_detected_within_a_second() {
+    let name = "car-loop_seed2_gpsloss.tlog";
+    let fail = first_failing_gps(name);
+    let r = run(name, &[]);
+    assert_eq!(r.outages.len(), 1, "{:?}", r.outages);
+    let o = &r.outages[0];
+    assert!(
+        o.start_s >= fail - 1e-6 && o.start_s - fail <= 1.0,
+        "{} vs {fail}",
+        o.start_s
+    );
+    assert!(o.ready && o.sent >= 950, "{o:?}");
+    // GPS returns at 450 s and is healthy again 10 s later.
+    assert!((o.end_s - 460.0).abs() < 1.0, "{}", o.end_s);
+    let sent = r.sent_heading_error_deg.summary;
+    assert!(sent.rms.unwrap() <= 1.0, "{sent:?}");
+}
+
+#[test]
+fn the_outage_flag_masks_good_gps() {
+    let r = run("car-loop_seed1.tlog", &[(300.0, 330.0)]);
+    assert_eq!(r.outages.len(), 1);
+    let o = &r.outages[0];
+    assert!((o.start_s - 300.0).abs() < 0.2, "{}", o.start_s);
+    // Masked until 330 s, then ten seconds of good reports.
+    assert!((o.end_s - 340.0).abs() < 0.3, "{}", o.end_s);
+    assert!(o.sent >= 390, "{}", o.sent);
+}
+
+#[test]
+fn the_sent_file_holds_what_the_report_counts_with_record_times_of_the_cause() {
+    let d = tempfile::tempdir().unwrap();
+    let sent = d.path().join("sent.tlog");
+    let opts = ReplayOptions {
+        outages: vec![(480.0, 600.0)],
+        sent: Some(sent.clone()),
+        ..Default::default()
+    };
+    let r = replay(&Config::embedded(), &log("car-loop_seed1.tlog"), &opts).unwrap();
+    let input_times: std::collections::HashSet<u64> = TlogReader::open(log("car-loop_seed1.tlog"))
+        .unwrap()
+        .map(|r| r.unwrap().time_usec)
+        .collect();
+    let mut n = 0;
+    let mut prev_yaw: Option<f64> = None;
+    let mut max_step = 0f64;
+    for rec in TlogReader::open(&sent).unwrap() {
+        let rec = rec.unwrap();
+        assert!(input_times.contains(&rec.time_usec));
+        let h = rec.frame.header();
+        assert_eq!((h.system_id, h.component_id), (1, 197));
+        let MavMessage::VISION_POSITION_ESTIMATE(v) = rec.frame.parse().unwrap() else {
+            panic!("not a VISION_POSITION_ESTIMATE");
+        };
+        assert_eq!((v.x, v.y, v.z), (0.0, 0.0, 0.0));
+        assert!(v.covariance[20] > 0.0 && v.covariance[20].is_finite());
+        assert!(v.covariance.iter().all(|c| c.is_finite()));
+        assert_eq!(v.reset_counter, 0);
+        if let Some(p) = prev_yaw {
+            max_step = max_step.max(angle::diff(v.yaw as f64, p).abs());
+        }
+        prev_yaw = Some(v.yaw as f64);
+        n += 1;
+    }
+    assert_eq!(n, r.sent["VISION_POSITION_ESTIMATE"]);
+    // A car turns at most ~25°/s: 0.1 s apart, no step above 5°.
+    assert!(max_step.to_degrees() < 5.0, "{}", max_step.to_degrees());
+}
+
+#[test]
+fn report_csv_and_plot_from_the_binary() {
+    let d = tempfile::tempdir().unwrap();
+    let (rep, csv, svg) = (
+        d.path().join("r.json"),
+        d.path().join("c.csv"),
+        d.path().join("p.svg"),
+    );
+    let o = Command::new(env!("CARGO_BIN_EXE_magbridge"))
+        .arg("replay")
+        .arg(log("car-loop_seed1.tlog"))
+        .args(["--outage", "480:600", "--report"])
+        .arg(&rep)
+        .arg("--csv")
+        .arg(&csv)
+        .arg("--plot")
+        .arg(&svg)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains("GPS outage") && stdout.contains("compensated"),
+        "{stdout}"
+    );
+    let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&rep).unwrap()).unwrap();
+    for k in [
+        "log",
+        "messages",
+        "skipped_bytes",
+        "crc_errors",
+        "duration_s",
+        "mag_samples",
+        "training_samples",
+        "outages",
+        "truth",
+        "heading_error_deg",
+        "sent",
+    ] {
+        assert!(j.get(k).is_some(), "report lacks {k}");
+    }
+    for a in ["raw", "compensated"] {
+        for b in ["train", "outage"] {
+            for s in ["n", "mean", "rms", "max_abs"] {
+                assert!(j["heading_error_deg"][a][b][s].is_number(), "{a}.{b}.{s}");
+            }
+        }
+    }
+    assert!(j["outages"][0]["start_s"].is_number() && j["outages"][0]["end_s"].is_number());
+    assert_eq!(j["truth"], "simstate");
+    assert!(j["sent"]["VISION_POSITION_ESTIMATE"].as_u64().unwrap() > 1000);
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next(),
+        Some("time_s,log_s,raw_deg,compensated_deg,reference_deg,truth_deg,gps")
+    );
+    assert!(lines.count() > 5900);
+    let svg = std::fs::read_to_string(&svg).unwrap();
+    assert!(svg.starts_with("<svg") && svg.contains("compensated"));
+}
+
+#[test]
+fn a_log_cut_mid_record_replays_what_it_holds() {
+    let d = tempfile::tempdir().unwrap();
+    let cut = d.path().join("cut.tlog");
+    let bytes = std::fs::read(log("car-loop_seed1.tlog")).unwrap();
+    std::fs::write(&cut, &bytes[..bytes.len() / 2 + 17]).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_magbridge"))
+        .arg("replay")
+        .arg(&cut)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = replay(&Config::embedded(), &cut, &ReplayOptions::default()).unwrap();
+    assert!(
+        r.skipped_bytes > 0 && r.skipped_bytes < 100,
+        "{}",
+        r.skipped_bytes
+    );
+    assert!(r.messages > 12_000);
+}
+
+#[test]
+fn distort_then_replay_compensates_injected_iron() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("d.tlog");
+    let o = Command::new(env!("CARGO_BIN_EXE_magbridge"))
+        .arg("distort")
+        .arg(log("car-loop_seed1.tlog"))
+        .arg("--out")
+        .arg(&out)
+        .args([
+            "--hard",
+            "60,-40,20",
+            "--soft",
+            "1.05,0.03,0;0.03,0.96,0;0,0,1",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let opts = ReplayOptions {
+        outages: vec![(480.0, 600.0)],
+        ..Default::default()
+    };
+    let r = replay(&Config::embedded(), &out, &opts).unwrap();
+    let e = &r.heading_error_deg;
+    assert!(e.raw.outage.rms.unwrap() > 10.0, "{:?}", e.raw.outage);
+    assert!(
+        e.compensated.outage.rms.unwrap() < 1.5,
+        "{:?}",
+        e.compensated.outage
+    );
+}
+
+#[test]
+fn demo_prints_the_summary() {
+    let o = Command::new(env!("CARGO_BIN_EXE_magbridge"))
+        .arg("demo")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        s.contains("GPS outage") && s.contains("headings sent"),
+        "{s}"
+    );
+}
