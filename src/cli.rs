@@ -90,7 +90,12 @@ pub const DEMO_LOG: &str = "sitl-logs/car-loop_seed1.tlog";
 pub const DEMO_OUTAGE: (f64, f64) = (480.0, 600.0);
 
 fn demo() -> anyhow::Result<()> {
-    let bundled = Path::new(env!("CARGO_MANIFEST_DIR")).join(DEMO_LOG);
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let bundled = if std::env::current_dir().is_ok_and(|d| d == root) {
+        PathBuf::from(DEMO_LOG)
+    } else {
+        root.join(DEMO_LOG)
+    };
     let (log, _tmp) = if bundled.is_file() {
         (bundled, None)
     } else {

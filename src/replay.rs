@@ -180,10 +180,23 @@ impl Evaluator {
                 break;
             }
             self.pending.pop_front();
-            match self.truth_at(p.t_s()) {
-                Some(tr) => self.score(p, tr),
-                None => self.no_truth += 1,
+            let truth = self.truth_at(p.t_s());
+            if truth.is_none() {
+                self.no_truth += 1;
             }
+            self.score(p, truth);
+        }
+    }
+
+    /// End of the log: what still waits is scored where the truth reaches, and
+    /// written to the CSV either way.
+    fn finish(&mut self) {
+        while let Some(p) = self.pending.pop_front() {
+            let truth = self.truth_at(p.t_s());
+            if truth.is_none() {
+                self.no_truth += 1;
+            }
+            self.score(p, truth);
         }
     }
 
@@ -202,7 +215,9 @@ impl Evaluator {
         Some(angle::lerp(y0, y1, f))
     }
 
-    fn score(&mut self, p: Pending, truth: f64) {
+    /// Scores one value against the truth at its time; without truth
+    /// (a gap in the log) the CSV row is still written, with an empty truth.
+    fn score(&mut self, p: Pending, truth: Option<f64>) {
         match p {
             Pending::Mag {
                 t_s,
@@ -212,26 +227,29 @@ impl Evaluator {
                 reference,
                 gps,
             } => {
-                let (er, ec) = (angle::diff(raw, truth), angle::diff(comp, truth));
-                match gps {
-                    GpsState::Healthy => {
-                        self.raw_train.add(er);
-                        self.comp_train.add(ec);
+                if let Some(truth) = truth {
+                    let (er, ec) = (angle::diff(raw, truth), angle::diff(comp, truth));
+                    match gps {
+                        GpsState::Healthy => {
+                            self.raw_train.add(er);
+                            self.comp_train.add(ec);
+                        }
+                        GpsState::Lost => {
+                            self.raw_outage.add(er);
+                            self.comp_outage.add(ec);
+                        }
+                        GpsState::Acquiring => {}
                     }
-                    GpsState::Lost => {
-                        self.raw_outage.add(er);
-                        self.comp_outage.add(ec);
-                    }
-                    GpsState::Acquiring => {}
                 }
                 if let Some((path, w)) = self.csv.as_mut() {
+                    let truth_deg =
+                        truth.map_or(String::new(), |t| format!("{:.3}", t.to_degrees()));
                     let r = writeln!(
                         w,
-                        "{t_s:.4},{log_s:.3},{:.3},{:.3},{:.3},{:.3},{}",
+                        "{t_s:.4},{log_s:.3},{:.3},{:.3},{:.3},{truth_deg},{}",
                         raw.to_degrees(),
                         comp.to_degrees(),
                         reference.to_degrees(),
-                        truth.to_degrees(),
                         gps.as_str()
                     );
                     if let Err(source) = r {
@@ -242,7 +260,7 @@ impl Evaluator {
                         self.csv = None;
                     }
                 }
-                if let Some(plot) = self.plot.as_mut() {
+                if let (Some(plot), Some(truth)) = (self.plot.as_mut(), truth) {
                     plot.push(PlotPoint {
                         log_s,
                         reference_deg: reference.to_degrees(),
@@ -253,6 +271,9 @@ impl Evaluator {
                 }
             }
             Pending::Sent { yaw, var, .. } => {
+                let Some(truth) = truth else {
+                    return;
+                };
                 let e = angle::diff(yaw, truth);
                 self.sent.add(e);
                 let sigma = var.max(0.0).sqrt();
@@ -445,6 +466,7 @@ pub fn replay(cfg: &Config, log: &Path, opts: &ReplayOptions) -> Result<Report, 
     if let Some(b) = bar {
         b.finish_and_clear();
     }
+    eval.finish();
     let stats = reader.stats();
     if stats.records == 0 {
         return Err(ReplayError::NoPackets {
@@ -507,6 +529,7 @@ pub fn replay(cfg: &Config, log: &Path, opts: &ReplayOptions) -> Result<Report, 
         },
         sent: sent_counts,
         time_to_ready_s: time_to_ready,
+        unscored: eval.no_truth,
         tlog: stats,
         counters,
     })

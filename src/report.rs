@@ -121,6 +121,8 @@ pub struct Report {
     pub sent: BTreeMap<String, u64>,
     /// Seconds from the first record until the model was first ready.
     pub time_to_ready_s: Option<f64>,
+    /// Samples and sent headings with no truth near their time (gaps in the log).
+    pub unscored: u64,
     pub tlog: TlogStats,
     pub counters: Counters,
 }
