@@ -114,6 +114,22 @@ fn mag_vector(x: f64, y: f64, z: f64) -> Option<[f64; 3]> {
     }
 }
 
+/// A magnetometer sample from an integer IMU message (mG, mrad/s).
+fn scaled_mag(
+    boot_s: Option<f64>,
+    compass: CompassId,
+    mag_mgauss: [i16; 3],
+    gyro_mrad_s: [i16; 3],
+) -> Option<Telemetry> {
+    let [x, y, z] = mag_mgauss.map(f64::from);
+    Some(Telemetry::Mag(MagSample {
+        boot_s,
+        compass,
+        field_body_mgauss: mag_vector(x, y, z)?,
+        gyro_rad_s: Some(gyro_mrad_s.map(|g| f64::from(g) * 1e-3)),
+    }))
+}
+
 /// Converts one message into a domain sample, or `None` for messages the
 /// bridge does not read. Compass selection happens later, in the core.
 pub fn from_mavlink(header: &MavHeader, msg: &MavMessage) -> Option<Telemetry> {
@@ -132,36 +148,24 @@ pub fn from_mavlink(header: &MavHeader, msg: &MavMessage) -> Option<Telemetry> {
                 ),
             is_px4: h.autopilot == MavAutopilot::MAV_AUTOPILOT_PX4,
         }),
-        MavMessage::RAW_IMU(m) => Telemetry::Mag(MagSample {
-            boot_s: boot_from_us(m.time_usec),
-            compass: CompassId::RawImu,
-            field_body_mgauss: mag_vector(m.xmag as f64, m.ymag as f64, m.zmag as f64)?,
-            gyro_rad_s: Some([
-                m.xgyro as f64 * 1e-3,
-                m.ygyro as f64 * 1e-3,
-                m.zgyro as f64 * 1e-3,
-            ]),
-        }),
-        MavMessage::SCALED_IMU2(m) => Telemetry::Mag(MagSample {
-            boot_s: Some(boot_from_ms(m.time_boot_ms)),
-            compass: CompassId::ScaledImu2,
-            field_body_mgauss: mag_vector(m.xmag as f64, m.ymag as f64, m.zmag as f64)?,
-            gyro_rad_s: Some([
-                m.xgyro as f64 * 1e-3,
-                m.ygyro as f64 * 1e-3,
-                m.zgyro as f64 * 1e-3,
-            ]),
-        }),
-        MavMessage::SCALED_IMU3(m) => Telemetry::Mag(MagSample {
-            boot_s: Some(boot_from_ms(m.time_boot_ms)),
-            compass: CompassId::ScaledImu3,
-            field_body_mgauss: mag_vector(m.xmag as f64, m.ymag as f64, m.zmag as f64)?,
-            gyro_rad_s: Some([
-                m.xgyro as f64 * 1e-3,
-                m.ygyro as f64 * 1e-3,
-                m.zgyro as f64 * 1e-3,
-            ]),
-        }),
+        MavMessage::RAW_IMU(m) => scaled_mag(
+            boot_from_us(m.time_usec),
+            CompassId::RawImu,
+            [m.xmag, m.ymag, m.zmag],
+            [m.xgyro, m.ygyro, m.zgyro],
+        )?,
+        MavMessage::SCALED_IMU2(m) => scaled_mag(
+            Some(boot_from_ms(m.time_boot_ms)),
+            CompassId::ScaledImu2,
+            [m.xmag, m.ymag, m.zmag],
+            [m.xgyro, m.ygyro, m.zgyro],
+        )?,
+        MavMessage::SCALED_IMU3(m) => scaled_mag(
+            Some(boot_from_ms(m.time_boot_ms)),
+            CompassId::ScaledImu3,
+            [m.xmag, m.ymag, m.zmag],
+            [m.xgyro, m.ygyro, m.zgyro],
+        )?,
         MavMessage::HIGHRES_IMU(m) => {
             // PX4 sends gauss; fields_updated bits 6..8 say the mag axes are fresh.
             if m.fields_updated.bits() & 0b1_1100_0000 == 0 && m.fields_updated.bits() != 0 {
