@@ -15,13 +15,25 @@
 //!
 //! The map from raw to true heading, `m ↦ m − δ`, is continuous on the
 //! circle, but a one-input net sees a jump at the input seam (`m = ±π`, due
-//! south). It does not need to model it: the output only has to be right
-//! modulo 2π, so the net learns the unwrapped ramp, from about −π − δ(±π)
-//! at `u → −1` to about π − δ(±π) at `u = 1`, 2π apart. Training makes that
-//! consistent because the innovation is the short way round,
-//! `angle::diff(d, h)`, and the output is wrapped to (−π, π]. Each end of
-//! the input range learns its side of the seam; a sample whose noise carries
-//! it across simply trains the other end, which is as right.
+//! south). It does not need to model the jump: the output only has to be
+//! right modulo 2π, so the net learns the unwrapped ramp, from about
+//! −π − δ(±π) at `u → −1` to about π − δ(±π) at `u = 1`, 2π apart. Training
+//! makes that consistent because the innovation is the short way round,
+//! `angle::diff(d, h)`, and the output is wrapped to (−π, π].
+//!
+//! # The seam: a periodic extension of the input
+//! The two ends of `(−1, 1]` are neighbours on the circle but as far apart
+//! as can be for the net, so what one end learns never reaches the other: a
+//! vehicle that trained at raw −170° and reads +179° in the outage would get
+//! an untrained output. The net's domain is therefore extended to
+//! `u ∈ [−1 − μ, 1 + μ]` (`μ = seam_overlap_deg / 180°`), its hidden centres
+//! span the whole of it, and an accepted sample within `μ` of the seam is
+//! learned twice, new and on every revisit: at `u` and at its image `u ∓ 2`,
+//! whose target is `d ∓ 2π`, the same through the wrapped innovation. What is
+//! learned just below +180° then sits, as its image, just past −180° on the
+//! same smooth net, and `predict`, at `u ∈ (−1, 1]`, interpolates between the
+//! two sides. The image update is not gated again (the sample has passed),
+//! so a sample near the seam costs one EKF update more.
 //!
 //! # Training: GEKF
 //! The weights are the state of a Kalman filter with a random-walk model and
@@ -49,7 +61,8 @@
 //! samples in that sector: a long straight leg then refreshes only its own
 //! sector instead of flushing the rest of the circle out of the buffer, so
 //! the revisits keep the whole lap in the model. The cost per `train` call is
-//! bounded: `1 + revisit_per_sample` updates of O((3s + 1)²). A rejected
+//! bounded: `1 + revisit_per_sample` updates of O((3s + 1)²), twice that
+//! for samples near the seam (see below). A rejected
 //! sample is neither stored nor followed by revisits: the model is left
 //! exactly as it was.
 //!
@@ -84,10 +97,11 @@
 //! has not, `H P Hᵀ` is large, and says so.
 //!
 //! # Initialisation
-//! Deterministic from `seed`: hidden centres spread evenly over the input
-//! range, both ends included (that is where the seam needs flexibility),
+//! Deterministic from `seed`: hidden centres spread evenly over the extended
+//! input range, both ends included (that is where the seam needs flexibility),
 //! with seeded jitter, slopes chosen so neighbouring sigmoids overlap, and
-//! the output layer fitted by least squares to the identity `h = πu`. An
+//! the output layer fitted by least squares to the identity `h = πu`, which
+//! is already consistent across the seam (`h(u − 2) = h(u) − 2π`). An
 //! untrained net therefore returns the raw heading, which is the best guess
 //! without data, instead of the arbitrary headings of the paper's random
 //! initialisation, and the ramp is shared by all neurons so each of them
@@ -140,6 +154,11 @@ pub struct PaperConfig {
     pub sigma_floor_deg: f64,
     /// Seed of the weight initialisation.
     pub seed: u64,
+    /// Width `μ` of the periodic extension past the input seam, degrees: the
+    /// net's domain is `u ∈ [−1 − μ, 1 + μ]` (μ in units of `u`, 180° = 1), and
+    /// a sample within it of ±180° is also learned at its image on the other
+    /// side; 0 gives the paper's plain `(−1, 1]`.
+    pub seam_overlap_deg: f64,
 }
 
 impl Default for PaperConfig {
@@ -159,6 +178,7 @@ impl Default for PaperConfig {
             innovation_window: 200,
             sigma_floor_deg: 0.2,
             seed: 0x6D61_6762_7269_6467,
+            seam_overlap_deg: 30.0,
         }
     }
 }
@@ -202,6 +222,7 @@ impl PaperConfig {
         check_range("gate_reopen_after", self.gate_reopen_after, 1, u32::MAX)?;
         check_range("innovation_window", self.innovation_window, 1, 1_000_000)?;
         check_range("sigma_floor_deg", self.sigma_floor_deg, 1e-4, 90.0)?;
+        check_range("seam_overlap_deg", self.seam_overlap_deg, 0.0, 90.0)?;
         Ok(())
     }
 
@@ -212,10 +233,16 @@ impl PaperConfig {
     fn variance_floor_rad2(&self) -> f64 {
         self.sigma_floor_deg.to_radians().powi(2)
     }
+
+    /// `μ`, the periodic extension in units of `u`.
+    fn seam_overlap(&self) -> f64 {
+        self.seam_overlap_deg / 180.0
+    }
 }
 
 /// Counters, so that nothing the filter refuses is hidden.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct PaperStats {
     /// `train` calls with a finite heading and reference.
     pub new_samples: u64,
@@ -231,6 +258,9 @@ pub struct PaperStats {
     pub numeric_skipped: u64,
     /// EKF updates on buffered samples.
     pub revisits: u64,
+    /// Extra EKF updates at the image, across the seam, of a sample within
+    /// `seam_overlap_deg` of ±180° (new and revisited).
+    pub seam_images: u64,
 }
 
 /// One stored training sample: the normalised input and its reference.
@@ -427,6 +457,21 @@ fn normalise(m: f64) -> f64 {
     angle::wrap_pi(m) / PI
 }
 
+/// The other point of the extended domain `[−1 − μ, 1 + μ]` that stands for
+/// the same heading as `u ∈ (−1, 1]`, if there is one: `u ∓ 2` within `μ`
+/// of the seam. Its target is the reference `∓ 2π`, which the wrapped
+/// innovation makes the reference itself.
+#[inline]
+fn seam_image(u: f64, mu: f64) -> Option<f64> {
+    if u > 1.0 - mu {
+        Some(u - 2.0)
+    } else if u < mu - 1.0 {
+        Some(u + 2.0)
+    } else {
+        None
+    }
+}
+
 /// The net output `h(w, u)`, radians, not wrapped (the tests check the
 /// Jacobian against it).
 #[cfg(test)]
@@ -488,15 +533,18 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     (acc[0] + acc[2]) + (acc[1] + acc[3]) + tail
 }
 
-/// Deterministic initial weights: hidden units spread over (−1, 1] with
-/// seeded jitter, output layer fitted to the identity `h = πu`.
-fn initial_weights(s: usize, seed: u64) -> Vec<f64> {
+/// Deterministic initial weights: hidden units spread over the extended
+/// domain `[−1 − μ, 1 + μ]` with seeded jitter, output layer fitted to the
+/// identity `h = πu` there (which is consistent across the seam:
+/// `h(u − 2) = h(u) − 2π`).
+fn initial_weights(s: usize, seed: u64, mu: f64) -> Vec<f64> {
     let mut rng = SplitMix64::new(seed);
-    let spacing = 2.0 / (s.max(2) - 1) as f64;
+    let half = 1.0 + mu;
+    let spacing = 2.0 * half / (s.max(2) - 1) as f64;
     let mut w = vec![0.0; 3 * s + 1];
     for j in 0..s {
         let slot = if s == 1 { 1.0 } else { j as f64 };
-        let centre = -1.0 + (slot + rng.uniform(-0.25, 0.25)) * spacing;
+        let centre = -half + (slot + rng.uniform(-0.25, 0.25)) * spacing;
         // Slope 2/spacing: a sigmoid rises over about two spacings, so
         // neighbours overlap and their sum is a smooth ramp.
         let slope = 2.0 / spacing * rng.uniform(0.8, 1.2);
@@ -510,7 +558,7 @@ fn initial_weights(s: usize, seed: u64) -> Vec<f64> {
     let mut atb = nalgebra::DVector::<f64>::zeros(m);
     let mut phi = vec![0.0; m];
     for g in 0..grid {
-        let u = -1.0 + 2.0 * g as f64 / (grid - 1) as f64;
+        let u = half * (-1.0 + 2.0 * g as f64 / (grid - 1) as f64);
         for j in 0..s {
             phi[j] = sigmoid(w[j] * u + w[s + j]);
         }
@@ -553,13 +601,16 @@ impl PaperNet {
         cfg.buffer_sectors = cfg.buffer_sectors.clamp(1, 360);
         cfg.buffer = cfg.buffer.min(100_000);
         cfg.innovation_window = cfg.innovation_window.max(1);
+        if !(0.0..=90.0).contains(&cfg.seam_overlap_deg) {
+            cfg.seam_overlap_deg = 0.0;
+        }
         let n = 3 * cfg.hidden + 1;
         let mut p = vec![0.0; n * n];
         for i in 0..n {
             p[i * n + i] = cfg.p0;
         }
         PaperNet {
-            w: initial_weights(cfg.hidden, cfg.seed),
+            w: initial_weights(cfg.hidden, cfg.seed, cfg.seam_overlap()),
             p,
             buffer: ReplayBuffer::new(cfg.buffer, cfg.buffer_sectors),
             coverage: vec![0; cfg.buffer_sectors],
@@ -664,6 +715,19 @@ impl PaperNet {
         }
     }
 
+    /// Learns an accepted sample once more at its image across the seam, if
+    /// it has one, so that both ends of the extended domain carry what was
+    /// seen there. Not gated again: the sample itself has passed.
+    fn learn_seam_image(&mut self, u: f64, reference_rad: f64) {
+        let Some(image) = seam_image(u, self.cfg.seam_overlap()) else {
+            return;
+        };
+        self.stats.seam_images += 1;
+        if let Update::Numeric(_) = self.ekf_update(image, reference_rad, None) {
+            self.stats.numeric_skipped += 1;
+        }
+    }
+
     /// Raw heading → `(unwrapped output, H P Hᵀ)`.
     fn output_with_variance(&self, m: f64) -> (f64, f64) {
         let n = self.n();
@@ -756,6 +820,7 @@ impl Compensator for PaperNet {
             self.innovation_var = self.innovation_var.max(innovation * innovation);
         }
         self.consecutive_rejections = 0;
+        self.learn_seam_image(u, reference_rad);
         self.buffer.push(sector, Sample { u, reference_rad });
         for _ in 0..self.cfg.revisit_per_sample {
             let Some(s) = self.buffer.next_revisit() else {
@@ -765,6 +830,7 @@ impl Compensator for PaperNet {
             if let Update::Numeric(_) = self.ekf_update(s.u, s.reference_rad, None) {
                 self.stats.numeric_skipped += 1;
             }
+            self.learn_seam_image(s.u, s.reference_rad);
         }
         TrainOutcome {
             innovation_rad: innovation,
@@ -961,6 +1027,37 @@ mod tests {
         assert!(rms < 0.5, "RMS {rms:.3}° (raw {raw_rms:.3}°)");
         assert!(raw_rms > 3.0);
         assert_eq!(net.stats().numeric_skipped, 0);
+    }
+
+    #[test]
+    fn what_is_learned_below_minus_180_carries_over_above_plus_180() {
+        // Given only raw headings in [−175°, −160°] with a constant +30°
+        // deviation (true = raw + 30°), when asked at raw +178°, then the net
+        // answers within 2° of 208° ≡ −152°: the seam image of the training
+        // range lies 7° away, on the extended domain.
+        let mut rng = SplitMix64::new(12);
+        let mut net = PaperNet::new(&PaperConfig::default());
+        for _ in 0..2000 {
+            let m = deg(rng.uniform(-175.0, -160.0));
+            net.train(&input(m), angle::wrap_pi(m + deg(30.0)));
+        }
+        assert!(net.stats().seam_images > 1000);
+        let truth = angle::wrap_pi(deg(178.0 + 30.0));
+        let (y, _) = net.output_with_variance(deg(178.0));
+        let err = angle::diff(y, truth).to_degrees();
+        assert!(err.abs() < 2.0, "net at raw 178°: {err:.2}° off");
+        // Without the extension, the far end of the ramp is untrained.
+        let plain = PaperConfig {
+            seam_overlap_deg: 0.0,
+            ..PaperConfig::default()
+        };
+        let mut net = PaperNet::new(&plain);
+        for _ in 0..2000 {
+            let m = deg(rng.uniform(-175.0, -160.0));
+            net.train(&input(m), angle::wrap_pi(m + deg(30.0)));
+        }
+        let (y, _) = net.output_with_variance(deg(178.0));
+        assert!(angle::diff(y, truth).to_degrees().abs() > 5.0);
     }
 
     #[test]
