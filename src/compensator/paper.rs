@@ -62,7 +62,7 @@
 //! sector instead of flushing the rest of the circle out of the buffer, so
 //! the revisits keep the whole lap in the model. The cost per `train` call is
 //! bounded: `1 + revisit_per_sample` updates of O((3s + 1)²), twice that
-//! for samples near the seam (see below). A rejected
+//! for samples near the seam (see above). A rejected
 //! sample is neither stored nor followed by revisits: the model is left
 //! exactly as it was.
 //!
@@ -96,6 +96,26 @@
 //! uncertainty twice. Where the net has seen data, `R̂` dominates; where it
 //! has not, `H P Hᵀ` is large, and says so.
 //!
+//! # Unseen headings: a blend with a fallback
+//! Sigmoids are not local: training in a few sectors moves the output
+//! everywhere, and far from the data it can be worse than raw. The best
+//! guess there is the raw heading plus the heading-independent part of the
+//! error (mounting yaw, declination error): the fallback `m + ē`, with `ē`
+//! the circular mean over heading sectors of each sector's EWMA of
+//! `diff(d, m)` (sector-balanced, so that where the vehicle dwelt does not
+//! outweigh the rest). `predict` returns `lerp(m + ē, h, c)` on the circle,
+//! with variance `c · var_net + (1 − c) · var_fallback`, `var_fallback` the
+//! EWMA of the fallback's own squared innovations (floored). The net's
+//! weight `c` comes from accepted samples per 10° bin: each bin's
+//! `1 − (1 − n/blend_full_after)²`, spread by a reach kernel (full within
+//! `blend_reach_deg / 2`, none past it), and interpolated between bin
+//! centres, so it is continuous in `m` and moves by at most
+//! `2 / blend_full_after` per sample. Within `μ` of the seam the net's
+//! output is itself blended with its image, which makes it continuous at
+//! ±180° even where the two ends have not been trained alike. The
+//! innovation `train` reports is against what `predict` said; the gate and
+//! `R̂` use the net's own.
+//!
 //! # Initialisation
 //! Deterministic from `seed`: hidden centres spread evenly over the extended
 //! input range, both ends included (that is where the seam needs flexibility),
@@ -108,12 +128,15 @@
 //! keeps slope and curvature to learn the deviation with.
 
 use serde::{Deserialize, Serialize};
-use std::f64::consts::PI;
+use std::f64::consts::{PI, TAU};
 
 use super::{CompInput, Compensator, Estimate, TrainOutcome};
 use crate::angle;
 use crate::config_error::ConfigError;
 use crate::rng::SplitMix64;
+
+/// Bins of raw heading (10° each) in which the blend counts training.
+const BLEND_BINS: usize = 36;
 
 /// Largest accepted `hidden`.
 pub const MAX_HIDDEN: usize = 64;
@@ -159,6 +182,16 @@ pub struct PaperConfig {
     /// a sample within it of ±180° is also learned at its image on the other
     /// side; 0 gives the paper's plain `(−1, 1]`.
     pub seam_overlap_deg: f64,
+    /// Accepted new samples a 10° bin of raw heading needs before the net is
+    /// trusted fully near it; below, `predict` blends towards the fallback
+    /// (raw plus the constant part of the error). 0 trusts the net everywhere.
+    pub blend_full_after: u64,
+    /// How far from trained headings the net is trusted, degrees: fully
+    /// within half of it, not at all beyond it, linearly in between.
+    pub blend_reach_deg: f64,
+    /// Length, in accepted samples of one sector, of the EWMA of the raw
+    /// heading's error there, from which the fallback's constant is taken.
+    pub fallback_window: u32,
 }
 
 impl Default for PaperConfig {
@@ -179,6 +212,9 @@ impl Default for PaperConfig {
             sigma_floor_deg: 0.2,
             seed: 0x6D61_6762_7269_6467,
             seam_overlap_deg: 30.0,
+            blend_full_after: 5,
+            blend_reach_deg: 120.0,
+            fallback_window: 200,
         }
     }
 }
@@ -223,6 +259,9 @@ impl PaperConfig {
         check_range("innovation_window", self.innovation_window, 1, 1_000_000)?;
         check_range("sigma_floor_deg", self.sigma_floor_deg, 1e-4, 90.0)?;
         check_range("seam_overlap_deg", self.seam_overlap_deg, 0.0, 90.0)?;
+        check_range("blend_full_after", self.blend_full_after, 0, 1_000_000)?;
+        check_range("blend_reach_deg", self.blend_reach_deg, 10.0, 180.0)?;
+        check_range("fallback_window", self.fallback_window, 1, 1_000_000)?;
         Ok(())
     }
 
@@ -343,15 +382,14 @@ impl ReplayBuffer {
     }
 }
 
-/// What one EKF update did, with the innovation `ν` it saw.
+/// What one EKF update did.
 enum Update {
     /// Learned; also carries the pre-update `H P Hᵀ`.
-    Accepted {
-        innovation: f64,
-        hph: f64,
-    },
-    Gated(f64),
-    Numeric(f64),
+    Accepted { innovation: f64, hph: f64 },
+    /// Rejected by the innovation gate; the model is untouched.
+    Gated,
+    /// Skipped: the update would have made the weights or `P` non-finite.
+    Numeric,
 }
 
 /// The paper's network and its GEKF, online. See the module docs.
@@ -369,6 +407,21 @@ pub struct PaperNet {
     /// `R̂`: EWMA of `ν² − H P Hᵀ` over new samples, rad²; may dip below 0
     /// early on, and is floored where it is used.
     innovation_var: f64,
+    /// The fallback's evidence: per heading sector, the EWMA of the unit
+    /// vector `(cos e, sin e)` of the raw heading's error `e = diff(d, m)`.
+    fallback_error: Vec<[f64; 2]>,
+    /// The fallback's constant: the circular mean over sectors of
+    /// `fallback_error`, so that the headings the vehicle dwelt at do not
+    /// outweigh the others; cached for `predict`.
+    fallback_offset: f64,
+    /// EWMA of the fallback's squared pre-update innovations, rad².
+    fallback_var: f64,
+    /// Accepted new samples per 10° bin of raw heading, for the blend.
+    blend_counts: Vec<u64>,
+    /// The net's weight at each bin centre, derived from `blend_counts`
+    /// (see [`trust_at_bins`]) and kept so that `predict` stays O(1).
+    #[serde(skip)]
+    trust: Vec<f64>,
     consecutive_rejections: u32,
     stats: PaperStats,
 }
@@ -383,6 +436,10 @@ struct PaperNetState {
     buffer: ReplayBuffer,
     coverage: Vec<u64>,
     innovation_var: f64,
+    fallback_error: Vec<[f64; 2]>,
+    fallback_offset: f64,
+    fallback_var: f64,
+    blend_counts: Vec<u64>,
     consecutive_rejections: u32,
     stats: PaperStats,
 }
@@ -433,6 +490,20 @@ impl TryFrom<PaperNetState> for PaperNet {
         if !(st.innovation_var.is_finite() && st.innovation_var >= 0.0) {
             return bad("innovation variance: negative or not finite");
         }
+        let unit = |v: &[f64; 2]| v.iter().all(|x| x.is_finite()) && v[0].hypot(v[1]) <= 1.0 + 1e-9;
+        if st.fallback_error.len() != st.cfg.buffer_sectors || !st.fallback_error.iter().all(unit) {
+            return bad("fallback errors: wrong sector count, or not unit vectors");
+        }
+        if !(st.fallback_offset.is_finite()
+            && st.fallback_var.is_finite()
+            && st.fallback_var >= 0.0)
+        {
+            return bad("fallback offset or variance: negative or not finite");
+        }
+        if st.blend_counts.len() != BLEND_BINS {
+            return bad("blend counts: wrong bin count");
+        }
+        let trust = trust_at_bins(&st.cfg, &st.blend_counts);
         Ok(PaperNet {
             cfg: st.cfg,
             w: st.w,
@@ -440,6 +511,11 @@ impl TryFrom<PaperNetState> for PaperNet {
             buffer: st.buffer,
             coverage: st.coverage,
             innovation_var: st.innovation_var,
+            fallback_error: st.fallback_error,
+            fallback_offset: st.fallback_offset,
+            fallback_var: st.fallback_var,
+            blend_counts: st.blend_counts,
+            trust,
             consecutive_rejections: st.consecutive_rejections,
             stats: st.stats,
         })
@@ -589,6 +665,45 @@ fn initial_weights(s: usize, seed: u64, mu: f64) -> Vec<f64> {
     w
 }
 
+/// The net's weight at each bin centre: the largest, over bins `k`, of the
+/// bin's own confidence `1 − (1 − nₖ/n_full)²` (rising fastest at first,
+/// like `n/(n + n₀)`, but reaching 1, so that a well-trained region keeps no
+/// share of the fallback's much larger variance) times a reach kernel of
+/// the distance `d` between the centres: 1 within `blend_reach_deg / 2`, 0
+/// beyond `blend_reach_deg`, linear in between. The net interpolates and
+/// extrapolates a little between the headings it has seen; far from them,
+/// its sigmoids say nothing, and the fallback takes over. O(bins²), run only
+/// when a bin that is not yet full gains a sample.
+fn trust_at_bins(cfg: &PaperConfig, counts: &[u64]) -> Vec<f64> {
+    let bins = counts.len();
+    let full = cfg.blend_full_after;
+    if full == 0 {
+        return vec![1.0; bins];
+    }
+    let own: Vec<f64> = counts
+        .iter()
+        .map(|&n| {
+            let x = (n as f64 / full as f64).min(1.0);
+            1.0 - (1.0 - x) * (1.0 - x)
+        })
+        .collect();
+    let width = 360.0 / bins.max(1) as f64;
+    let reach = cfg.blend_reach_deg;
+    (0..bins)
+        .map(|j| {
+            own.iter()
+                .enumerate()
+                .filter(|&(_, &c)| c > 0.0)
+                .map(|(k, &c)| {
+                    let steps = j.abs_diff(k).min(bins - j.abs_diff(k));
+                    let d = steps as f64 * width;
+                    c * ((reach - d) / (0.5 * reach)).clamp(0.0, 1.0)
+                })
+                .fold(0.0, f64::max)
+        })
+        .collect()
+}
+
 impl PaperNet {
     /// A fresh, untrained net (it returns about the raw heading).
     ///
@@ -601,6 +716,10 @@ impl PaperNet {
         cfg.buffer_sectors = cfg.buffer_sectors.clamp(1, 360);
         cfg.buffer = cfg.buffer.min(100_000);
         cfg.innovation_window = cfg.innovation_window.max(1);
+        cfg.fallback_window = cfg.fallback_window.max(1);
+        if !(10.0..=180.0).contains(&cfg.blend_reach_deg) {
+            cfg.blend_reach_deg = PaperConfig::default().blend_reach_deg;
+        }
         if !(0.0..=90.0).contains(&cfg.seam_overlap_deg) {
             cfg.seam_overlap_deg = 0.0;
         }
@@ -615,6 +734,11 @@ impl PaperNet {
             buffer: ReplayBuffer::new(cfg.buffer, cfg.buffer_sectors),
             coverage: vec![0; cfg.buffer_sectors],
             innovation_var: cfg.r_rad2(),
+            fallback_error: vec![[0.0; 2]; cfg.buffer_sectors],
+            fallback_offset: 0.0,
+            fallback_var: cfg.r_rad2(),
+            blend_counts: vec![0; BLEND_BINS],
+            trust: trust_at_bins(&cfg, &[0; BLEND_BINS]),
             consecutive_rejections: 0,
             stats: PaperStats::default(),
             cfg,
@@ -666,13 +790,13 @@ impl PaperNet {
         if let Some(gv) = gate_var {
             let g2 = self.cfg.gate_sigma * self.cfg.gate_sigma;
             if innovation * innovation > g2 * (hph + gv) {
-                return Update::Gated(innovation);
+                return Update::Gated;
             }
         }
         // S = H P Hᵀ + R.
         let s_inn = hph + self.cfg.r_rad2();
         if !(s_inn.is_finite() && s_inn > 0.0 && innovation.is_finite()) {
-            return Update::Numeric(innovation);
+            return Update::Numeric;
         }
         // w ← w + K ν with K = P Hᵀ / S; P ← P − g gᵀ with g = P Hᵀ / √S.
         let gain = innovation / s_inn;
@@ -682,7 +806,7 @@ impl PaperNet {
             .zip(&self.w)
             .all(|(&k, &wi)| (wi + k * gain).is_finite() && (k * root).is_finite());
         if !finite {
-            return Update::Numeric(innovation);
+            return Update::Numeric;
         }
         for (wi, &k) in self.w.iter_mut().zip(ph.iter()) {
             *wi += k * gain;
@@ -723,19 +847,119 @@ impl PaperNet {
             return;
         };
         self.stats.seam_images += 1;
-        if let Update::Numeric(_) = self.ekf_update(image, reference_rad, None) {
+        if let Update::Numeric = self.ekf_update(image, reference_rad, None) {
             self.stats.numeric_skipped += 1;
         }
     }
 
-    /// Raw heading → `(unwrapped output, H P Hᵀ)`.
+    /// The net's weight `c` at raw heading `m`: the trust at bin centres
+    /// interpolated linearly on the circle, so that `c`, and with it the
+    /// output, is continuous in `m`, also across ±180°.
+    fn confidence(&self, m: f64) -> f64 {
+        let bins = self.trust.len();
+        if bins == 0 {
+            return 1.0;
+        }
+        // Bin k covers [k, k + 1) in units of bins from north; its centre is
+        // at k + ½.
+        let x = angle::wrap_2pi(m) / TAU * bins as f64 - 0.5;
+        let below = x.floor();
+        let f = x - below;
+        let k0 = if below < 0.0 {
+            bins - 1
+        } else {
+            (below as usize).min(bins - 1)
+        };
+        let k1 = (k0 + 1) % bins;
+        (1.0 - f) * self.trust[k0] + f * self.trust[k1]
+    }
+
+    /// The fallback for raw heading `m`: raw plus the constant part of the error.
+    fn fallback(&self, m: f64) -> f64 {
+        angle::wrap_pi(m + self.fallback_offset)
+    }
+
+    /// The blended heading for raw heading `m` and net output `y`, with the
+    /// net's weight `c`.
+    fn blend(&self, m: f64, y: f64, c: f64) -> f64 {
+        if c >= 1.0 {
+            angle::wrap_pi(y)
+        } else {
+            angle::lerp(self.fallback(m), y, c)
+        }
+    }
+
+    /// Learns the fallback from an accepted sample in `sector` (counted in
+    /// `coverage` already): its squared innovation into `fallback_var`, the
+    /// raw error into the sector's mean, and the new constant.
+    fn learn_fallback(&mut self, m: f64, reference_rad: f64, sector: usize) {
+        let nu = angle::diff(reference_rad, self.fallback(m));
+        let len = self
+            .stats
+            .accepted
+            .clamp(1, u64::from(self.cfg.innovation_window));
+        self.fallback_var += (nu * nu - self.fallback_var) / len as f64;
+        let n = self.coverage.get(sector).copied().unwrap_or(0);
+        let alpha = 1.0 / n.clamp(1, u64::from(self.cfg.fallback_window)) as f64;
+        let e = angle::diff(reference_rad, m);
+        if let Some(v) = self.fallback_error.get_mut(sector) {
+            v[0] += alpha * (e.cos() - v[0]);
+            v[1] += alpha * (e.sin() - v[1]);
+        }
+        let (c, s) = self
+            .fallback_error
+            .iter()
+            .fold((0.0, 0.0), |(c, s), v| (c + v[0], s + v[1]));
+        // A vanishing resultant (errors all round the circle) has no
+        // direction: the raw heading alone is then the best guess.
+        self.fallback_offset = if c.hypot(s) > 1e-9 { s.atan2(c) } else { 0.0 };
+    }
+
+    /// Near the seam, the weight of the net at `u` against its image: ½ at
+    /// the seam, rising linearly to 1 at `μ` from it; `None` outside.
+    fn seam_share(&self, u: f64) -> Option<(f64, f64)> {
+        let mu = self.cfg.seam_overlap();
+        let image = seam_image(u, mu)?;
+        Some((image, 0.5 + 0.5 * (1.0 - u.abs()) / mu))
+    }
+
+    /// The net's heading for raw heading `m`, unwrapped: `h(u)`, and within
+    /// `μ` of the seam blended with its image, `h(u ∓ 2) ± 2π`, so that the
+    /// two ends of the domain give one value at ±180° however well they
+    /// agree (away from the data they need not).
+    fn net_output(&self, m: f64) -> f64 {
+        let (w, s) = (&self.w, self.cfg.hidden);
+        let u = normalise(m);
+        let mut jac = [0.0; MAX_WEIGHTS];
+        let y = output_and_jacobian(w, s, u, &mut jac[..self.n()]);
+        match self.seam_share(u) {
+            None => y,
+            Some((image, keep)) => {
+                let y2 = output_and_jacobian(w, s, image, &mut jac[..self.n()]);
+                keep * y + (1.0 - keep) * (y2 + TAU.copysign(u))
+            }
+        }
+    }
+
+    /// Raw heading → `(net_output, H P Hᵀ)`, with `H` the Jacobian of the
+    /// blended output near the seam.
     fn output_with_variance(&self, m: f64) -> (f64, f64) {
         let n = self.n();
+        let s = self.cfg.hidden;
         let mut h_buf = [0.0; MAX_WEIGHTS];
         let mut ph_buf = [0.0; MAX_WEIGHTS];
         let h = &mut h_buf[..n];
         let ph = &mut ph_buf[..n];
-        let y = output_and_jacobian(&self.w, self.cfg.hidden, normalise(m), h);
+        let u = normalise(m);
+        let mut y = output_and_jacobian(&self.w, s, u, h);
+        if let Some((image, keep)) = self.seam_share(u) {
+            // ph holds the image's Jacobian for a moment.
+            let y2 = output_and_jacobian(&self.w, s, image, ph);
+            y = keep * y + (1.0 - keep) * (y2 + TAU.copysign(u));
+            for (hi, &h2) in h.iter_mut().zip(ph.iter()) {
+                *hi = keep * *hi + (1.0 - keep) * h2;
+            }
+        }
         sym_mat_vec(&self.p, n, h, ph);
         (y, dot(h, ph).max(0.0))
     }
@@ -771,9 +995,18 @@ impl Compensator for PaperNet {
             };
         }
         let (y, hph) = self.output_with_variance(m);
+        let floor = self.cfg.variance_floor_rad2();
+        let var_net = hph + self.innovation_var.max(floor);
+        let c = self.confidence(m);
+        if c >= 1.0 {
+            return Estimate {
+                heading_rad: angle::wrap_pi(y),
+                variance_rad2: var_net,
+            };
+        }
         Estimate {
-            heading_rad: angle::wrap_pi(y),
-            variance_rad2: hph + self.innovation_var.max(self.cfg.variance_floor_rad2()),
+            heading_rad: self.blend(m, y, c),
+            variance_rad2: c * var_net + (1.0 - c) * self.fallback_var.max(floor),
         }
     }
 
@@ -794,19 +1027,22 @@ impl Compensator for PaperNet {
         let reopening = self.consecutive_rejections >= self.cfg.gate_reopen_after;
         let gate = (self.coverage[sector] >= self.cfg.gate_after && !reopening)
             .then(|| self.cfg.r_rad2().max(self.innovation_var));
+        // What `predict` said before this sample, for the innovation reported.
+        let said = self.blend(m, self.net_output(m), self.confidence(m));
+        let reported = angle::diff(reference_rad, said);
         let (innovation, hph) = match self.ekf_update(u, reference_rad, gate) {
-            Update::Gated(nu) => {
+            Update::Gated => {
                 self.stats.rejected_gate += 1;
                 self.consecutive_rejections = self.consecutive_rejections.saturating_add(1);
                 return TrainOutcome {
-                    innovation_rad: nu,
+                    innovation_rad: reported,
                     accepted: false,
                 };
             }
-            Update::Numeric(nu) => {
+            Update::Numeric => {
                 self.stats.numeric_skipped += 1;
                 return TrainOutcome {
-                    innovation_rad: nu,
+                    innovation_rad: reported,
                     accepted: false,
                 };
             }
@@ -815,6 +1051,15 @@ impl Compensator for PaperNet {
         self.stats.accepted += 1;
         self.coverage[sector] = self.coverage[sector].saturating_add(1);
         self.record_innovation(innovation, hph);
+        self.learn_fallback(m, reference_rad, sector);
+        let bin = angle::sector(m, BLEND_BINS);
+        if let Some(n) = self.blend_counts.get_mut(bin) {
+            *n = n.saturating_add(1);
+            // Trust changes only until the bin is full.
+            if *n <= self.cfg.blend_full_after {
+                self.trust = trust_at_bins(&self.cfg, &self.blend_counts);
+            }
+        }
         if reopening {
             self.stats.gate_reopened += 1;
             self.innovation_var = self.innovation_var.max(innovation * innovation);
@@ -827,13 +1072,13 @@ impl Compensator for PaperNet {
                 break;
             };
             self.stats.revisits += 1;
-            if let Update::Numeric(_) = self.ekf_update(s.u, s.reference_rad, None) {
+            if let Update::Numeric = self.ekf_update(s.u, s.reference_rad, None) {
                 self.stats.numeric_skipped += 1;
             }
             self.learn_seam_image(s.u, s.reference_rad);
         }
         TrainOutcome {
-            innovation_rad: innovation,
+            innovation_rad: reported,
             accepted: true,
         }
     }
@@ -1058,6 +1303,81 @@ mod tests {
         }
         let (y, _) = net.output_with_variance(deg(178.0));
         assert!(angle::diff(y, truth).to_degrees().abs() > 5.0);
+    }
+
+    /// A net trained back and forth over raw headings in [−40°, 50°] only,
+    /// with the synthetic deviation.
+    fn trained_in_three_sectors(rng: &mut SplitMix64) -> PaperNet {
+        let mut net = PaperNet::new(&PaperConfig::default());
+        for k in 0..3000 {
+            let phase = k as f64 / 300.0 * std::f64::consts::TAU;
+            let theta = deg(5.0 + 45.0 * phase.sin());
+            net.train(&input(raw(theta, rng)), theta);
+        }
+        net
+    }
+
+    #[test]
+    fn far_from_trained_headings_predict_falls_back_to_raw_plus_the_constant() {
+        // Given training in three sectors only, when asked 180° away, then
+        // the answer is the fallback, raw + the circular mean of the raw
+        // error, with the fallback's variance; near the data it is the net's.
+        let mut rng = SplitMix64::new(21);
+        let net = trained_in_three_sectors(&mut rng);
+        let m = deg(-175.0);
+        let est = net.predict(&input(m));
+        assert_eq!(net.confidence(m), 0.0);
+        assert!(angle::diff(est.heading_rad, net.fallback(m)).abs() < 1e-12);
+        let floor = net.cfg.variance_floor_rad2();
+        assert!((est.variance_rad2 - net.fallback_var.max(floor)).abs() < 1e-15);
+        // The raw error over [−40°, 50°] averages about 3° + 5° cos 2θ + 12° sin(θ + ½).
+        assert!(net.fallback_offset.to_degrees().abs() < 25.0);
+        let theta = deg(10.0);
+        let m = raw(theta, &mut rng);
+        assert_eq!(net.confidence(m), 1.0);
+        let err = angle::diff(net.predict(&input(m)).heading_rad, theta);
+        assert!(err.abs() < deg(1.5), "{:.2}°", err.to_degrees());
+    }
+
+    #[test]
+    fn the_blend_is_continuous_in_heading_and_in_training() {
+        let mut rng = SplitMix64::new(22);
+        let mut net = trained_in_three_sectors(&mut rng);
+        // Round the circle in 0.01° steps: no jumps, also across ±180° (the
+        // untrained net itself may be steep: ten times the raw slope at most).
+        let mut worst = 0.0f64;
+        let mut last = net.predict(&input(deg(-180.0))).heading_rad;
+        for k in 1..=36_000 {
+            let h = net
+                .predict(&input(deg(-180.0 + k as f64 * 0.01)))
+                .heading_rad;
+            let m = deg(-180.0 + k as f64 * 0.01);
+            // Where the untrained net is about opposite to the fallback, the
+            // short way between them flips: an inherent seam of any blend on
+            // the circle, weighted by the small `c` such a region has.
+            let gap = angle::diff(net.output_with_variance(m).0, net.fallback(m)).abs();
+            if gap < deg(170.0) {
+                worst = worst.max(angle::diff(h, last).abs());
+            }
+            last = h;
+        }
+        assert!(worst < deg(0.1), "largest step {:.3}°", worst.to_degrees());
+        // A count that ticks moves the net's weight by at most 2 / n_full,
+        // and the output by that share of the net–fallback gap, not a jump.
+        let full = net.cfg.blend_full_after as f64;
+        for m in [deg(100.0), deg(150.0), deg(-120.0)] {
+            let bin = angle::sector(m, BLEND_BINS);
+            let (c0, h0) = (net.confidence(m), net.predict(&input(m)).heading_rad);
+            net.blend_counts[bin] += 1;
+            net.trust = trust_at_bins(&net.cfg, &net.blend_counts);
+            let (c1, h1) = (net.confidence(m), net.predict(&input(m)).heading_rad);
+            let gap = angle::diff(net.output_with_variance(m).0, net.fallback(m)).abs();
+            assert!(
+                (0.0..=2.0 / full + 1e-12).contains(&(c1 - c0)),
+                "{c0} → {c1}"
+            );
+            assert!(angle::diff(h1, h0).abs() <= (c1 - c0) * gap + 1e-9);
+        }
     }
 
     #[test]
