@@ -49,15 +49,10 @@ pub(crate) fn specific_force_body(euler: [f64; 3], acc_ned: Vector3<f64>) -> Vec
     body_to_ned(euler).transpose() * (acc_ned - Vector3::new(0.0, 0.0, G))
 }
 
-/// Magnetic heading of a body-frame field, levelled with roll and pitch:
-/// atan2(−Yh, Xh) with Xh = mx cosθ + (my sinφ + mz cosφ) sinθ,
-/// Yh = my cosφ − mz sinφ.
+/// Magnetic heading of a body-frame field, levelled with roll and pitch: the
+/// same tilt compensation the bridge uses.
 pub(crate) fn tilt_compensated_heading(m: Vector3<f64>, roll: f64, pitch: f64) -> f64 {
-    let (sphi, cphi) = roll.sin_cos();
-    let (sth, cth) = pitch.sin_cos();
-    let xh = m.x * cth + (m.y * sphi + m.z * cphi) * sth;
-    let yh = m.y * cphi - m.z * sphi;
-    (-yh).atan2(xh)
+    crate::heading::magnetic_heading([m.x, m.y, m.z], roll, pitch)
 }
 
 /// Local flat-earth conversion from NED metres around a home point to
