@@ -99,6 +99,7 @@ impl PlotData {
             .legend(move |(x, y)| Circle::new((x, y), 3, color.filled()));
         }
         h.configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
             .background_style(WHITE.mix(0.8))
             .border_style(BLACK)
             .draw()?;
@@ -135,6 +136,7 @@ impl PlotData {
         .label("compensated")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLUE));
         e.configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
             .background_style(WHITE.mix(0.8))
             .border_style(BLACK)
             .draw()?;
