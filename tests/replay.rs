@@ -359,3 +359,17 @@ fn demo_prints_the_summary() {
         "{s}"
     );
 }
+
+#[test]
+fn the_papers_wavelet_denoising_runs_causally_in_replay() {
+    let mut cfg = Config::embedded();
+    cfg.input.wavelet = true;
+    let opts = ReplayOptions {
+        outages: vec![(480.0, 600.0)],
+        ..Default::default()
+    };
+    let r = replay(&cfg, &log("car-loop_seed1.tlog"), &opts).unwrap();
+    let comp = r.heading_error_deg.compensated.outage;
+    assert!(comp.rms.unwrap() <= 1.0, "{comp:?}");
+    assert_eq!(r.sent["VISION_POSITION_ESTIMATE"], 1200);
+}
