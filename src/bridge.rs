@@ -250,6 +250,12 @@ impl Bridge {
         }
     }
 
+    /// The autopilot's (system, component) id, once its heartbeat is seen
+    /// (or as configured): where commands go and whose system id we adopt.
+    pub fn autopilot(&self) -> Option<(u8, u8)> {
+        self.autopilot
+    }
+
     pub fn gps_state(&self) -> GpsState {
         self.gps.state()
     }

@@ -22,6 +22,8 @@ pub struct Config {
     pub compensator: CompensatorConfig,
     pub readiness: ReadinessConfig,
     pub output: OutputConfig,
+    pub link: LinkConfig,
+    pub state: StateConfig,
 }
 
 /// Which magnetometer the bridge reads.
@@ -168,6 +170,13 @@ pub struct OutputConfig {
     /// magnetometer headings with the autopilot's short-term yaw change; 0
     /// carries the latest sample forward alone.
     pub fusion_tau_s: f64,
+    /// Switch ArduPilot's EKF3 source set on outages (MAV_CMD_SET_EKF_SOURCE_SET).
+    /// Off by default: it changes how the autopilot navigates, so the user opts in.
+    pub switch_source_set: bool,
+    /// The source set (its yaw from ExternalNav) selected when an outage starts.
+    pub source_set_outage: u8,
+    /// The source set selected again when GPS is healthy.
+    pub source_set_gps: u8,
 }
 
 impl Default for OutputConfig {
@@ -177,6 +186,76 @@ impl Default for OutputConfig {
             send: SendPolicy::Outage,
             component_id: 197,
             fusion_tau_s: 1.0,
+            switch_source_set: false,
+            source_set_outage: 2,
+            source_set_gps: 1,
+        }
+    }
+}
+
+/// The live link to the autopilot (`magbridge run`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct LinkConfig {
+    /// A connection URL as the `mavlink` crate spells it: `udpin:HOST:PORT`,
+    /// `udpout:HOST:PORT`, `tcpin:`, `tcpout:`, `serial:PATH:BAUD`.
+    pub connect: String,
+    /// Seconds of wall time without a message from the autopilot before the
+    /// link counts as silent (nothing is sent until it talks again).
+    pub timeout_s: f64,
+    /// Stream rates asked of the autopilot.
+    pub rates_hz: RatesConfig,
+}
+
+impl Default for LinkConfig {
+    fn default() -> Self {
+        LinkConfig {
+            connect: "udpin:0.0.0.0:14550".into(),
+            timeout_s: 3.0,
+            rates_hz: RatesConfig::default(),
+        }
+    }
+}
+
+/// Rates (Hz) requested with MAV_CMD_SET_MESSAGE_INTERVAL.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RatesConfig {
+    pub raw_imu: f64,
+    pub attitude: f64,
+    pub gps_raw_int: f64,
+    pub sys_status: f64,
+}
+
+impl Default for RatesConfig {
+    fn default() -> Self {
+        RatesConfig {
+            raw_imu: 10.0,
+            attitude: 10.0,
+            gps_raw_int: 5.0,
+            sys_status: 2.0,
+        }
+    }
+}
+
+/// Where the bridge keeps what it learned and what it reports.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct StateConfig {
+    /// Directory for the saved state; none keeps nothing across runs.
+    pub dir: Option<PathBuf>,
+    /// Seconds of wall time between saves.
+    pub save_every_s: f64,
+    /// A JSON status file rewritten (atomically) with every status line.
+    pub status_file: Option<PathBuf>,
+}
+
+impl Default for StateConfig {
+    fn default() -> Self {
+        StateConfig {
+            dir: None,
+            save_every_s: 30.0,
+            status_file: None,
         }
     }
 }
@@ -281,6 +360,32 @@ impl Config {
         check_range("output.rate_hz", o.rate_hz, 1.0, 50.0)?;
         check_range("output.component_id", o.component_id as f64, 1.0, 255.0)?;
         check_range("output.fusion_tau_s", o.fusion_tau_s, 0.0, 60.0)?;
+        check_range("output.source_set_outage", o.source_set_outage, 1, 3)?;
+        check_range("output.source_set_gps", o.source_set_gps, 1, 3)?;
+        let l = &self.link;
+        if l.connect.trim().is_empty() {
+            return Err(ConfigError::new(
+                "link.connect",
+                "\"\"",
+                "must be a connection URL such as udpin:0.0.0.0:14550",
+            ));
+        }
+        check_range("link.timeout_s", l.timeout_s, 0.1, 600.0)?;
+        check_range("link.rates_hz.raw_imu", l.rates_hz.raw_imu, 0.1, 400.0)?;
+        check_range("link.rates_hz.attitude", l.rates_hz.attitude, 0.1, 400.0)?;
+        check_range(
+            "link.rates_hz.gps_raw_int",
+            l.rates_hz.gps_raw_int,
+            0.1,
+            100.0,
+        )?;
+        check_range(
+            "link.rates_hz.sys_status",
+            l.rates_hz.sys_status,
+            0.1,
+            100.0,
+        )?;
+        check_range("state.save_every_s", self.state.save_every_s, 1.0, 86_400.0)?;
         Ok(())
     }
 }
@@ -313,6 +418,29 @@ mod tests {
             .to_string();
         assert!(e.starts_with("c.toml: "), "{e}");
         assert!(e.contains("rat_hz"), "{e}");
+    }
+
+    #[test]
+    fn link_and_state_values_are_checked() {
+        let e = Config::from_toml_str("[link]\ntimeout_s = 0\n", Path::new("c.toml"))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(e, "c.toml: link.timeout_s = 0: must be between 0.1 and 600");
+        let e = Config::from_toml_str("[output]\nsource_set_outage = 4\n", Path::new("c.toml"))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "c.toml: output.source_set_outage = 4: must be between 1 and 3"
+        );
+        let c = Config::from_toml_str(
+            "[link]\nconnect = \"serial:/dev/ttyACM0:115200\"\n[link.rates_hz]\nraw_imu = 50\n[state]\ndir = \"/var/lib/magbridge\"\n",
+            Path::new("c.toml"),
+        )
+        .unwrap();
+        assert_eq!(c.link.rates_hz.raw_imu, 50.0);
+        assert_eq!(c.link.rates_hz.attitude, 10.0);
+        assert_eq!(c.state.dir, Some(PathBuf::from("/var/lib/magbridge")));
     }
 
     #[test]
