@@ -30,6 +30,18 @@ pub struct Cli {
 pub enum Command {
     /// Replays a bundled simulated car loop with a GPS outage and prints the summary.
     Demo,
+    /// Runs the live bridge on a MAVLink link to the autopilot until SIGINT or SIGTERM.
+    Run {
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Connection URL (overrides link.connect): udpin:HOST:PORT, udpout:HOST:PORT,
+        /// tcpin:HOST:PORT, tcpout:HOST:PORT, serial:PATH:BAUD.
+        #[arg(long)]
+        connect: Option<String>,
+        /// State directory (overrides state.dir).
+        #[arg(long)]
+        state_dir: Option<PathBuf>,
+    },
     /// Replays a recorded telemetry log and reports how good the heading would have been.
     Replay {
         log: PathBuf,
@@ -85,44 +97,143 @@ fn load_config(path: Option<&Path>) -> anyhow::Result<Config> {
     }
 }
 
-/// The log `demo` replays, and the outage it masks.
-pub const DEMO_LOG: &str = "sitl-logs/car-loop_seed1.tlog";
-pub const DEMO_OUTAGE: (f64, f64) = (480.0, 600.0);
+/// The demo's simulated autopilot: the car loop with a real GPS outage (fix
+/// lost) from 480 s to 560 s, played this many times faster than real time.
+pub const DEMO_OUTAGE: (f64, f64) = (480.0, 560.0);
+pub const DEMO_SPEED: f64 = 40.0;
 
+/// The demo: the simulator plays an ArduPilot rover over loopback UDP, the
+/// real live bridge (`live::run`) talks to it.
 fn demo() -> anyhow::Result<()> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let bundled = if std::env::current_dir().is_ok_and(|d| d == root) {
-        PathBuf::from(DEMO_LOG)
-    } else {
-        root.join(DEMO_LOG)
-    };
-    let (log, _tmp) = if bundled.is_file() {
-        (bundled, None)
-    } else {
-        // An installed binary has no checkout beside it: simulate the same log.
-        let dir = std::env::temp_dir().join(format!("magbridge-demo-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).with_context(|| dir.display().to_string())?;
-        let p = dir.join("car-loop_seed1.tlog");
-        simulate(Scenario::CarLoop, None, 1, Vec::new(), &p)?;
-        (p, Some(dir))
-    };
-    println!(
-        "magbridge demo: replaying {} with GPS masked from {} s to {} s\n",
-        log.display(),
-        DEMO_OUTAGE.0,
-        DEMO_OUTAGE.1
-    );
-    let opts = ReplayOptions {
+    let opts = SimOptions {
+        scenario: Scenario::CarLoop,
+        seconds: None,
+        seed: 1,
         outages: vec![DEMO_OUTAGE],
-        progress: true,
-        ..Default::default()
     };
-    let report = replay::replay(&Config::embedded(), &log, &opts)?;
-    print!("{}", report.human());
-    if let Some(dir) = _tmp {
-        std::fs::remove_dir_all(dir).ok();
-    }
+    let mut w = TlogWriter::new(Vec::new());
+    sim::simulate(&opts, &mut w).map_err(|e| anyhow!("simulator: {e}"))?;
+    let bytes = w.finish().context("simulator")?;
+    let records = crate::live::standin::records_from_tlog(&bytes);
+    let mut cfg = Config::embedded();
+    cfg.output.switch_source_set = true;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    let (report, summary) = rt.block_on(async {
+        let (standin, addr) = crate::live::standin::Standin::bind(records)
+            .await
+            .context("stand-in autopilot")?;
+        println!(
+            "magbridge demo: a simulated ArduPilot rover (car loop, 600 s, GPS lost {}–{} s) \
+             plays over UDP {addr} at {DEMO_SPEED}× real time; `magbridge run` talks to it\n",
+            DEMO_OUTAGE.0, DEMO_OUTAGE.1
+        );
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let url = format!("udpout:{addr}");
+        let bridge = tokio::spawn(async move {
+            crate::live::run(cfg, &url, async {
+                let _ = stop_rx.await;
+            })
+            .await
+        });
+        let sopts = crate::live::standin::StandinOptions {
+            speed: DEMO_SPEED,
+            ..Default::default()
+        };
+        let report = standin.play(&sopts).await.context("stand-in autopilot")?;
+        let _ = stop_tx.send(());
+        let summary = bridge.await.context("bridge task")??;
+        anyhow::Ok((report, summary))
+    })?;
+    print!("{}", demo_summary(&report, &summary));
     Ok(())
+}
+
+fn demo_summary(r: &crate::live::standin::StandinReport, s: &crate::live::RunSummary) -> String {
+    use std::fmt::Write as _;
+    let mut o = String::new();
+    let ours: Vec<_> = r.heartbeats.iter().filter(|h| h.1 == 197).collect();
+    let _ = writeln!(
+        o,
+        "  {} records played over {:.1} s of log in {:.1} s; the bridge sent {} heartbeats \
+         (component 197, type {}), asked for messages {:?}",
+        r.records_played,
+        r.log_duration_s,
+        r.wall_s,
+        ours.len(),
+        ours.first().map_or(0, |h| h.2),
+        r.interval_requests.iter().map(|q| q.0).collect::<Vec<_>>()
+    );
+    let _ = writeln!(
+        o,
+        "  trained on {} samples, innovation RMS {}, {}",
+        s.training_samples,
+        s.innovation_rms_deg
+            .map_or("-".into(), |v| format!("{v:.2}°")),
+        if s.ready { "ready" } else { "not ready" }
+    );
+    let fmt = |e: &crate::report::ErrorStats| {
+        let m = e.summary();
+        match (m.rms, m.max_abs) {
+            (Some(rms), Some(max)) => format!("{rms:.2}° / {max:.2}°   (n = {})", m.n),
+            _ => "-".into(),
+        }
+    };
+    let _ = writeln!(
+        o,
+        "  heading error against the simulator's truth (RMS / max):"
+    );
+    let _ = writeln!(
+        o,
+        "    GPS outage   magnetometer, uncompensated   {}",
+        fmt(&r.raw_outage)
+    );
+    let _ = writeln!(
+        o,
+        "                 autopilot's own yaw            {}",
+        fmt(&r.autopilot_outage)
+    );
+    // Headings go on until GPS is healthy again (EKF3's 10 s of good reports), so
+    // each outage is scored up to the next one.
+    for (k, &(a, b)) in r.gps_outages.iter().enumerate() {
+        let until = r.gps_outages.get(k + 1).map_or(f64::INFINITY, |n| n.0);
+        let e = r.heading_errors((a, until));
+        let _ = writeln!(
+            o,
+            "                 sent by magbridge              {}",
+            fmt(&e)
+        );
+        let sent: Vec<f64> = r
+            .headings
+            .iter()
+            .filter(|h| h.log_s >= a && h.log_s < until)
+            .map(|h| h.log_s)
+            .collect();
+        let span = match (sent.first(), sent.last()) {
+            (Some(f), Some(l)) if l > f => l - f,
+            _ => f64::NAN,
+        };
+        let sets: Vec<String> = r
+            .source_sets
+            .iter()
+            .map(|(t, set)| format!("set {set} at {t:.1} s"))
+            .collect();
+        let _ = writeln!(
+            o,
+            "  GPS outage {a:.1}–{b:.1} s: {} headings sent ({:.1} Hz of log time, until GPS was healthy again); EKF source {}",
+            sent.len(),
+            sent.len() as f64 / span,
+            if sets.is_empty() {
+                "not switched".to_string()
+            } else {
+                sets.join(", ")
+            }
+        );
+    }
+    o
 }
 
 fn simulate(
@@ -157,6 +268,28 @@ fn simulate(
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Demo => demo(),
+        Command::Run {
+            config,
+            connect,
+            state_dir,
+        } => {
+            let mut cfg = load_config(config.as_deref())?;
+            if let Some(c) = connect {
+                cfg.link.connect = c;
+            }
+            if let Some(d) = state_dir {
+                cfg.state.dir = Some(d);
+            }
+            let url = cfg.link.connect.clone();
+            // One thread is plenty for a few hundred messages a second, and
+            // leaves the companion computer's other cores alone.
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .context("cannot start the async runtime")?;
+            rt.block_on(crate::live::run(cfg, &url, crate::live::signals()))?;
+            Ok(())
+        }
         Command::Replay {
             log,
             config,

@@ -17,6 +17,9 @@
 //! - [`wavelet`]: causal sliding-window Daubechies wavelet denoiser, one per field axis.
 //! - [`readiness`]: when a model has earned the right to send heading.
 //! - [`bridge`]: the sans-I/O core: message in, messages to send out.
+//! - [`live`]: the live bridge (`magbridge run`): the core on a MAVLink link with tokio,
+//!   heartbeats, stream requests, source-set switching, link faults
+//!   ([`live::citizen`]: those duties sans-I/O; [`live::standin`]: a stand-in autopilot over UDP).
 //! - [`replay`]: a tlog through the core, scored against truth; [`report`] and [`plot`] show it.
 //! - [`sim`]: the simulator that writes ArduPilot-like telemetry logs with SIMSTATE truth.
 //! - [`config`], [`config_error`]: the TOML configuration and its checks.
@@ -33,6 +36,7 @@ pub mod config_error;
 pub mod distort;
 pub mod gps;
 pub mod heading;
+pub mod live;
 pub mod plot;
 pub mod readiness;
 pub mod replay;

@@ -1,0 +1,628 @@
+//! The live bridge (`magbridge run`): the sans-I/O core driven by a MAVLink
+//! link with tokio.
+//!
+//! One link task owns the connection (a receive loop and a send loop over
+//! it, reconnecting with backoff when either fails); the core in between
+//! ([`LiveCore`]) gets every message with its arrival time and returns what
+//! to send. [`run`] takes the link's URL and a shutdown future, so a test runs
+//! the whole program against a stand-in autopilot ([`standin`]).
+
+pub mod citizen;
+pub mod standin;
+
+use std::future::Future;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use mavlink::dialects::ardupilotmega::{MavCmd, MavMessage};
+use mavlink::error::{MessageReadError, MessageWriteError};
+use mavlink::{AsyncConnection, AsyncMavConnection, ConnectionAddress, MavHeader, Message};
+use tokio::sync::mpsc;
+use tokio::task::JoinHandle;
+use tokio::time::Instant;
+
+use crate::bridge::{Bridge, Event, Observer, Outgoing};
+use crate::config::Config;
+use crate::gps::GpsState;
+use citizen::{RateMonitor, SourceSwitch, StreamRequests};
+
+/// What `run` could not start with.
+#[derive(Debug, thiserror::Error)]
+pub enum LiveError {
+    #[error("{url}: not a connection URL (udpin:HOST:PORT, udpout:HOST:PORT, tcpin:HOST:PORT, tcpout:HOST:PORT, serial:PATH:BAUD): {source}")]
+    Address { url: String, source: std::io::Error },
+    #[error("{url}: cannot open the link: {source}")]
+    Connect { url: String, source: std::io::Error },
+    #[error("the link task stopped unexpectedly")]
+    LinkTask,
+}
+
+/// What a run did, for the demo and the tests.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct RunSummary {
+    pub counters: crate::bridge::Counters,
+    pub link: LinkCounters,
+    /// Source sets commanded: (wall s since start, set, acknowledged).
+    pub source_sets: Vec<(f64, u8, bool)>,
+    pub training_samples: u64,
+    pub ready: bool,
+    pub innovation_rms_deg: Option<f64>,
+}
+
+/// What happened on the link.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct LinkCounters {
+    pub received: u64,
+    /// Packets the crate framed but could not decode (unknown id, bad enum), skipped.
+    pub malformed: u64,
+    pub heartbeats_sent: u64,
+    pub commands_sent: u64,
+    /// Messages dropped because the link could not take them fast enough.
+    pub dropped_out: u64,
+    pub reconnects: u64,
+    /// Times the autopilot went silent for `link.timeout_s`.
+    pub silences: u64,
+}
+
+/// Wall clock: UNIX µs at the start plus tokio's monotonic time since, so that
+/// tests with paused time see a consistent clock.
+#[derive(Debug, Clone, Copy)]
+pub struct Clock {
+    unix_start_us: u64,
+    start: Instant,
+}
+
+impl Clock {
+    pub fn start() -> Self {
+        let unix_start_us = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_micros() as u64)
+            .unwrap_or(0);
+        Clock {
+            unix_start_us,
+            start: Instant::now(),
+        }
+    }
+
+    pub fn now_us(&self) -> u64 {
+        self.unix_start_us + self.start.elapsed().as_micros() as u64
+    }
+
+    pub fn wall_s(&self) -> f64 {
+        self.start.elapsed().as_secs_f64()
+    }
+}
+
+/// One thing from the link task to the core.
+#[derive(Debug)]
+enum Inbound {
+    Message {
+        recv_us: u64,
+        header: MavHeader,
+        msg: MavMessage,
+    },
+    Malformed,
+    Down(String),
+    Up,
+}
+
+/// The link's health as the core sees it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LinkState {
+    /// No heartbeat from the autopilot yet.
+    Waiting,
+    Up,
+    /// The autopilot has been silent for `link.timeout_s`.
+    Silent,
+    /// The transport failed; reconnecting.
+    Down,
+}
+
+impl LinkState {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LinkState::Waiting => "waiting for autopilot",
+            LinkState::Up => "up",
+            LinkState::Silent => "autopilot silent",
+            LinkState::Down => "reconnecting",
+        }
+    }
+}
+
+/// Keeps the core's GPS and sent events for the link logic.
+#[derive(Default)]
+struct Events {
+    gps: Vec<GpsState>,
+    sent: bool,
+}
+
+impl Observer for Events {
+    fn event(&mut self, e: &Event) {
+        match e {
+            Event::Gps { state, .. } => self.gps.push(*state),
+            Event::Sent { .. } => self.sent = true,
+            _ => {}
+        }
+    }
+}
+
+/// The live bridge between the link and the sans-I/O [`Bridge`]: the bridge
+/// plus the citizen duties (heartbeat, stream requests, source sets, link
+/// timeout). Sans-I/O too: wall time is passed in.
+pub struct LiveCore {
+    cfg: Config,
+    pub bridge: Bridge,
+    pub out: Vec<Outgoing>,
+    pub link_state: LinkState,
+    last_heard_s: f64,
+    streams: Option<StreamRequests>,
+    rates: RateMonitor,
+    pub source: SourceSwitch,
+    pub link: LinkCounters,
+    sequence: u8,
+}
+
+impl LiveCore {
+    pub fn new(cfg: &Config) -> Self {
+        LiveCore {
+            cfg: cfg.clone(),
+            bridge: Bridge::new(cfg),
+            out: Vec::new(),
+            link_state: LinkState::Waiting,
+            last_heard_s: 0.0,
+            streams: None,
+            rates: RateMonitor::default(),
+            source: SourceSwitch::default(),
+            link: LinkCounters::default(),
+            sequence: 0,
+        }
+    }
+
+    /// The system id we send with: the autopilot's once known, else the configured one, else 1.
+    fn our_system_id(&self) -> u8 {
+        match self.bridge.autopilot() {
+            Some((s, _)) => s,
+            None if self.cfg.input.system_id != 0 => self.cfg.input.system_id,
+            None => 1,
+        }
+    }
+
+    fn push(&mut self, msg: MavMessage) {
+        self.out.push(Outgoing {
+            header: MavHeader {
+                system_id: u32::from(self.our_system_id()),
+                component_id: self.cfg.output.component_id,
+                sequence: self.sequence,
+            },
+            msg,
+        });
+        self.sequence = self.sequence.wrapping_add(1);
+    }
+
+    pub fn heartbeat(&mut self) {
+        self.link.heartbeats_sent += 1;
+        self.push(citizen::heartbeat());
+    }
+
+    fn from_autopilot(&self, header: &MavHeader) -> bool {
+        self.bridge
+            .autopilot()
+            .is_some_and(|(s, c)| header.system_id == u32::from(s) && header.component_id == c)
+    }
+
+    /// One message from the link, arrived at `recv_us` (UNIX µs), `wall_s` after the start.
+    pub fn on_message(&mut self, wall_s: f64, recv_us: u64, header: &MavHeader, msg: &MavMessage) {
+        self.link.received += 1;
+        let mut ev = Events::default();
+        let known_before = self.bridge.autopilot().is_some();
+        if self.link_state == LinkState::Silent && self.from_autopilot(header) {
+            // The clock of a silent autopilot may have jumped: the core's
+            // boot clock handles a reboot; the link just says so.
+            tracing::info!("autopilot talking again: resuming");
+        }
+        self.bridge
+            .handle(recv_us, header, msg, &mut self.out, &mut ev);
+        if !self.from_autopilot(header) {
+            return;
+        }
+        if !known_before {
+            if let Some((s, c)) = self.bridge.autopilot() {
+                tracing::info!(
+                    system_id = s,
+                    component_id = c,
+                    "autopilot found: requesting streams"
+                );
+                self.streams = Some(StreamRequests::new(&self.cfg));
+            }
+        }
+        if matches!(self.link_state, LinkState::Silent | LinkState::Waiting) {
+            self.rates.restart(wall_s);
+        }
+        self.link_state = LinkState::Up;
+        self.last_heard_s = wall_s;
+        self.rates.count(msg.message_id());
+        if let MavMessage::COMMAND_ACK(a) = msg {
+            let ours =
+                a.target_component == 0 || a.target_component == self.cfg.output.component_id;
+            if ours {
+                match a.command {
+                    MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
+                        if let Some(s) = self.streams.as_mut() {
+                            s.on_ack(a.result);
+                        }
+                    }
+                    MavCmd::MAV_CMD_SET_EKF_SOURCE_SET => self.source.on_ack(wall_s, a.result),
+                    _ => {}
+                }
+            }
+        }
+        if self.cfg.output.switch_source_set {
+            for state in &ev.gps {
+                if *state == GpsState::Healthy
+                    && self.source.target() == Some(self.cfg.output.source_set_outage)
+                {
+                    self.source.request(self.cfg.output.source_set_gps);
+                }
+            }
+            // The first heading of an outage is already queued, so EKF3 has
+            // our yaw to reset to when it switches.
+            if ev.sent && self.bridge.gps_state() != GpsState::Healthy {
+                self.source.request(self.cfg.output.source_set_outage);
+            }
+        }
+        self.poll_commands(wall_s);
+    }
+
+    fn poll_commands(&mut self, wall_s: f64) {
+        let Some(target) = self.bridge.autopilot() else {
+            return;
+        };
+        if self.link_state != LinkState::Up {
+            return;
+        }
+        let mut cmds = Vec::new();
+        if let Some(s) = self.streams.as_mut() {
+            s.poll(wall_s, target, &mut cmds);
+        }
+        self.source.poll(wall_s, target, &mut cmds);
+        self.link.commands_sent += cmds.len() as u64;
+        for c in cmds {
+            self.push(c);
+        }
+    }
+
+    /// The periodic duties: link timeout, command retries, rate watch.
+    pub fn on_tick(&mut self, wall_s: f64) {
+        if self.link_state == LinkState::Up && wall_s - self.last_heard_s > self.cfg.link.timeout_s
+        {
+            self.link_state = LinkState::Silent;
+            self.link.silences += 1;
+            tracing::warn!(
+                "autopilot silent for {:.1} s: keeping the model, sending nothing",
+                wall_s - self.last_heard_s
+            );
+        }
+        self.poll_commands(wall_s);
+        if self.link_state == LinkState::Up {
+            if let Some(s) = self.streams.as_ref() {
+                for (id, hz, want) in self.rates.check(wall_s, s) {
+                    tracing::warn!(
+                        msg_id = id,
+                        "message {id} arrives at {hz:.1} Hz, {want:.1} Hz asked"
+                    );
+                }
+            }
+        }
+    }
+
+    pub fn on_link_down(&mut self, why: &str) {
+        tracing::warn!("link failed: {why}: reconnecting");
+        self.link_state = LinkState::Down;
+    }
+
+    pub fn on_link_up(&mut self) {
+        self.link.reconnects += 1;
+        tracing::info!("link reopened");
+        self.link_state = LinkState::Waiting;
+    }
+
+    /// The status line's fields.
+    pub fn status(&self) -> Status {
+        let c = self.bridge.counters();
+        Status {
+            link: self.link_state.as_str(),
+            autopilot: self.bridge.autopilot(),
+            gps: self.bridge.gps_state().as_str(),
+            training_samples: c.training_samples,
+            innovation_rms_deg: self.bridge.innovation_rms_deg(),
+            ready: self.bridge.readiness().is_ok(),
+            not_ready: self.bridge.readiness().err().map(|r| r.to_string()),
+            sent: c.sent,
+            received: self.link.received,
+            malformed: self.link.malformed,
+            source_set: self.source.confirmed,
+            rates_hz: self.rates.measured_hz,
+        }
+    }
+
+    pub fn summary(&self) -> RunSummary {
+        let c = self.bridge.counters();
+        RunSummary {
+            training_samples: c.training_samples,
+            counters: c,
+            link: self.link.clone(),
+            source_sets: self.source.history.clone(),
+            ready: self.bridge.readiness().is_ok(),
+            innovation_rms_deg: self.bridge.innovation_rms_deg(),
+        }
+    }
+}
+
+/// One status line, also written as JSON to `state.status_file`.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Status {
+    pub link: &'static str,
+    pub autopilot: Option<(u8, u8)>,
+    pub gps: &'static str,
+    pub training_samples: u64,
+    pub innovation_rms_deg: Option<f64>,
+    pub ready: bool,
+    pub not_ready: Option<String>,
+    pub sent: u64,
+    pub received: u64,
+    pub malformed: u64,
+    pub source_set: Option<u8>,
+    /// Measured RAW_IMU, ATTITUDE, GPS_RAW_INT, SYS_STATUS rates, Hz.
+    pub rates_hz: [Option<f64>; 4],
+}
+
+/// Writes `text` to `path` atomically: a temporary file beside it, then a
+/// rename, so a reader never sees half a file.
+fn write_atomic(path: &Path, text: &str) -> std::io::Result<()> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, text)?;
+    std::fs::rename(&tmp, path)
+}
+
+/// Aborts the task it owns when dropped, so no task outlives `run`.
+struct TaskGuard<T>(JoinHandle<T>);
+
+impl<T> Drop for TaskGuard<T> {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
+type Conn = AsyncConnection<MavMessage>;
+
+async fn connect(url: &str) -> std::io::Result<Conn> {
+    let mut c = mavlink::connect_async::<MavMessage>(url).await?;
+    // ArduPilot ports may speak v1; we send v2.
+    c.set_allow_recv_any_version(true);
+    c.set_protocol_version(mavlink::MavlinkVersion::V2);
+    Ok(c)
+}
+
+const BACKOFF_MIN: Duration = Duration::from_millis(250);
+const BACKOFF_MAX: Duration = Duration::from_secs(5);
+
+/// Receives until the transport fails; returns why.
+async fn read_loop(conn: Arc<Conn>, clock: Clock, tx: mpsc::Sender<Inbound>) -> String {
+    loop {
+        // `try_recv` (not `recv`) so decode errors come back to be counted.
+        let item = match conn.try_recv().await {
+            Ok((header, msg)) => Inbound::Message {
+                recv_us: clock.now_us(),
+                header,
+                msg,
+            },
+            Err(MessageReadError::Parse(_)) => Inbound::Malformed,
+            Err(MessageReadError::Io(e)) => match e.kind() {
+                std::io::ErrorKind::Interrupted
+                | std::io::ErrorKind::WouldBlock
+                | std::io::ErrorKind::TimedOut => continue,
+                _ => return e.to_string(),
+            },
+        };
+        if tx.send(item).await.is_err() {
+            return "core stopped".into();
+        }
+    }
+}
+
+/// Sends until the transport fails; returns why.
+async fn write_loop(conn: &Conn, rx: &mut mpsc::Receiver<Outgoing>) -> String {
+    while let Some(o) = rx.recv().await {
+        match conn.send(&o.header, &o.msg).await {
+            Ok(_) => {}
+            Err(MessageWriteError::Io(e)) => return e.to_string(),
+            Err(e) => tracing::warn!("cannot encode {}: {e}", o.msg.message_name()),
+        }
+    }
+    "core stopped".into()
+}
+
+/// Owns the connection: serves it until it fails, then reconnects with
+/// backoff, forever (it never exits on its own; `run` aborts it).
+async fn drive_link(
+    url: String,
+    first: Conn,
+    clock: Clock,
+    tx: mpsc::Sender<Inbound>,
+    mut rx: mpsc::Receiver<Outgoing>,
+) {
+    let mut conn = Some(first);
+    let mut backoff = BACKOFF_MIN;
+    loop {
+        let c = match conn.take() {
+            Some(c) => c,
+            None => {
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(BACKOFF_MAX);
+                match connect(&url).await {
+                    Ok(c) => {
+                        if tx.send(Inbound::Up).await.is_err() {
+                            return;
+                        }
+                        c
+                    }
+                    Err(e) => {
+                        tracing::debug!("{url}: reconnect failed: {e}");
+                        continue;
+                    }
+                }
+            }
+        };
+        let c = Arc::new(c);
+        let opened = Instant::now();
+        let mut reader = TaskGuard(tokio::spawn(read_loop(c.clone(), clock, tx.clone())));
+        let why = tokio::select! {
+            r = &mut reader.0 => r.unwrap_or_else(|e| e.to_string()),
+            w = write_loop(&c, &mut rx) => w,
+        };
+        drop(reader);
+        if tx.is_closed() {
+            return;
+        }
+        if opened.elapsed() > BACKOFF_MAX * 2 {
+            backoff = BACKOFF_MIN;
+        }
+        if tx.send(Inbound::Down(why)).await.is_err() {
+            return;
+        }
+    }
+}
+
+/// How often the link timeout, command retries and rates are looked at.
+const TICK: Duration = Duration::from_millis(100);
+/// The status line's period.
+pub const STATUS_EVERY: Duration = Duration::from_secs(10);
+
+/// Runs the live bridge on the link `url` until `shutdown` completes.
+///
+/// # Errors
+/// The URL does not parse, or the link cannot be opened at the start (a
+/// serial device that does not exist, a port in use). Later failures of the
+/// link are reconnected, never returned.
+pub async fn run(
+    cfg: Config,
+    url: &str,
+    shutdown: impl Future<Output = ()>,
+) -> Result<RunSummary, LiveError> {
+    ConnectionAddress::parse_address(url).map_err(|source| LiveError::Address {
+        url: url.to_owned(),
+        source,
+    })?;
+    let first = connect(url).await.map_err(|source| LiveError::Connect {
+        url: url.to_owned(),
+        source,
+    })?;
+    tracing::info!("{url}: link open");
+    let clock = Clock::start();
+    let (in_tx, mut in_rx) = mpsc::channel::<Inbound>(1024);
+    let (out_tx, out_rx) = mpsc::channel::<Outgoing>(256);
+    let _link = TaskGuard(tokio::spawn(drive_link(
+        url.to_owned(),
+        first,
+        clock,
+        in_tx,
+        out_rx,
+    )));
+
+    let mut core = LiveCore::new(&cfg);
+    let mut heartbeat = tokio::time::interval(Duration::from_secs(1));
+    heartbeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut tick = tokio::time::interval(TICK);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut status = tokio::time::interval_at(Instant::now() + STATUS_EVERY, STATUS_EVERY);
+    status.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    tokio::pin!(shutdown);
+
+    loop {
+        tokio::select! {
+            biased;
+            _ = &mut shutdown => break,
+            item = in_rx.recv() => match item {
+                Some(Inbound::Message { recv_us, header, msg }) => {
+                    core.on_message(clock.wall_s(), recv_us, &header, &msg);
+                }
+                Some(Inbound::Malformed) => core.link.malformed += 1,
+                Some(Inbound::Down(why)) => core.on_link_down(&why),
+                Some(Inbound::Up) => core.on_link_up(),
+                None => return Err(LiveError::LinkTask),
+            },
+            _ = heartbeat.tick() => core.heartbeat(),
+            _ = tick.tick() => core.on_tick(clock.wall_s()),
+            _ = status.tick() => report_status(&core, &cfg),
+        }
+        for o in core.out.drain(..) {
+            match out_tx.try_send(o) {
+                Ok(()) => {}
+                // A stale heading is worth nothing: drop rather than queue.
+                Err(mpsc::error::TrySendError::Full(_)) => core.link.dropped_out += 1,
+                Err(mpsc::error::TrySendError::Closed(_)) => return Err(LiveError::LinkTask),
+            }
+        }
+    }
+    tracing::info!("shutting down");
+    report_status(&core, &cfg);
+    Ok(core.summary())
+}
+
+fn report_status(core: &LiveCore, cfg: &Config) {
+    let s = core.status();
+    tracing::info!(
+        "status: link {}, GPS {}, trained {} samples, innovation RMS {}, {}, {} headings sent, {} received ({} malformed)",
+        s.link,
+        s.gps,
+        s.training_samples,
+        s.innovation_rms_deg
+            .map_or("-".to_string(), |v| format!("{v:.2}°")),
+        match &s.not_ready {
+            None => "ready".to_string(),
+            Some(why) => format!("not ready ({why})"),
+        },
+        s.sent,
+        s.received,
+        s.malformed
+    );
+    if let Some(p) = &cfg.state.status_file {
+        // A few hundred bytes every 10 s: blocking the runtime for it is cheaper than a thread.
+        let r = serde_json::to_string(&s)
+            .map_err(std::io::Error::other)
+            .and_then(|j| write_atomic(p, &(j + "\n")));
+        if let Err(e) = r {
+            tracing::warn!("{}: cannot write the status file: {e}", p.display());
+        }
+    }
+}
+
+/// Completes on SIGINT or SIGTERM.
+pub async fn signals() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    r = tokio::signal::ctrl_c() => if r.is_err() { std::future::pending::<()>().await },
+                    _ = term.recv() => {}
+                }
+            }
+            Err(_) => {
+                if tokio::signal::ctrl_c().await.is_err() {
+                    std::future::pending::<()>().await;
+                }
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        if tokio::signal::ctrl_c().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    }
+}

@@ -1,0 +1,433 @@
+//! A stand-in autopilot for the demo and the tests: plays tlog records over
+//! UDP, paced by their record timestamps at a chosen speed, answers
+//! COMMAND_LONG with COMMAND_ACK, and records what the bridge sends back,
+//! scored against the log's SIMSTATE truth.
+//!
+//! It binds a socket and waits for the bridge's first packet (PX4 wakes a
+//! link the same way), then replies to that address.
+
+// REQUEST_DATA_STREAM is deprecated in the XML, but it is the fallback that
+// older ArduPilot firmware still honours.
+#![allow(deprecated)]
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use mavlink::dialects::ardupilotmega::{MavCmd, MavMessage, MavResult, COMMAND_ACK_DATA};
+use mavlink::{MavHeader, MavlinkVersion};
+use tokio::net::UdpSocket;
+use tokio::time::Instant;
+
+use crate::angle;
+use crate::heading;
+use crate::report::ErrorStats;
+use crate::tlog::{Frame, TlogDecoder};
+
+/// How the stand-in behaves.
+#[derive(Debug, Clone)]
+pub struct StandinOptions {
+    /// Log seconds per wall second.
+    pub speed: f64,
+    /// Answer SET_MESSAGE_INTERVAL (false: stay silent, to test the fallback).
+    pub ack_intervals: bool,
+    pub ack_source_set: bool,
+    /// How long to wait for the bridge's first packet.
+    pub wait_for_bridge: Duration,
+    /// How long to keep listening after the last record.
+    pub linger: Duration,
+    /// Stop playing (stay silent) from this log time to that one, seconds: a link fault.
+    pub silence: Option<(f64, f64)>,
+}
+
+impl Default for StandinOptions {
+    fn default() -> Self {
+        StandinOptions {
+            speed: 20.0,
+            ack_intervals: true,
+            ack_source_set: true,
+            wait_for_bridge: Duration::from_secs(10),
+            linger: Duration::from_millis(300),
+            silence: None,
+        }
+    }
+}
+
+/// A heading that came back, and the truth at its time.
+#[derive(Debug, Clone, Copy)]
+pub struct Heading {
+    /// Log time of the last record played when it arrived.
+    pub log_s: f64,
+    /// Its `usec`, as autopilot boot seconds.
+    pub boot_s: f64,
+    pub yaw_rad: f64,
+    pub variance_rad2: f64,
+    pub truth_rad: Option<f64>,
+    /// The component it came from.
+    pub component_id: u8,
+}
+
+/// What came back from the bridge.
+#[derive(Debug, Clone, Default)]
+pub struct StandinReport {
+    pub records_played: u64,
+    pub log_duration_s: f64,
+    pub wall_s: f64,
+    /// (system, component, mavtype, autopilot) of each HEARTBEAT received.
+    pub heartbeats: Vec<(u8, u8, u8, u8)>,
+    /// SET_MESSAGE_INTERVAL requests: (message id, interval µs).
+    pub interval_requests: Vec<(u32, f32)>,
+    /// REQUEST_DATA_STREAM requests: (stream id, rate Hz).
+    pub data_stream_requests: Vec<(u8, u16)>,
+    /// SET_EKF_SOURCE_SET commands: (log s, set).
+    pub source_sets: Vec<(f64, u8)>,
+    pub headings: Vec<Heading>,
+    /// GPS outages in the log (fix below 3D): (start, end) log s.
+    pub gps_outages: Vec<(f64, f64)>,
+    /// Inside those outages, against the truth: the uncompensated magnetometer
+    /// heading and the autopilot's own ATTITUDE yaw.
+    pub raw_outage: ErrorStats,
+    pub autopilot_outage: ErrorStats,
+    pub undecodable: u64,
+}
+
+impl StandinReport {
+    /// Error statistics of the headings inside `window` (log s) that have truth.
+    pub fn heading_errors(&self, window: (f64, f64)) -> ErrorStats {
+        let mut s = ErrorStats::default();
+        for h in &self.headings {
+            if h.log_s >= window.0 && h.log_s < window.1 {
+                if let Some(t) = h.truth_rad {
+                    s.add(angle::diff(h.yaw_rad, t));
+                }
+            }
+        }
+        s
+    }
+}
+
+/// Decodes a whole tlog held in memory into records (UNIX µs, packet).
+pub fn records_from_tlog(bytes: &[u8]) -> Vec<(u64, Frame)> {
+    let mut d = TlogDecoder::new();
+    let mut out = Vec::new();
+    for chunk in bytes.chunks(crate::tlog::PUSH_LEN) {
+        d.push(chunk);
+        while let Some(r) = d.next_record() {
+            out.push((r.time_usec, r.frame));
+        }
+    }
+    d.finish();
+    while let Some(r) = d.next_record() {
+        out.push((r.time_usec, r.frame));
+    }
+    out
+}
+
+pub struct Standin {
+    socket: UdpSocket,
+    records: Vec<(u64, Frame)>,
+}
+
+impl Standin {
+    /// Binds `127.0.0.1:0`.
+    ///
+    /// # Errors
+    /// The socket cannot be bound.
+    pub async fn bind(records: Vec<(u64, Frame)>) -> std::io::Result<(Standin, SocketAddr)> {
+        let socket = UdpSocket::bind("127.0.0.1:0").await?;
+        let addr = socket.local_addr()?;
+        Ok((Standin { socket, records }, addr))
+    }
+
+    /// Plays every record, then lingers; returns what came back.
+    ///
+    /// # Errors
+    /// The socket failed, or the bridge sent nothing within `wait_for_bridge`.
+    pub async fn play(self, opts: &StandinOptions) -> std::io::Result<StandinReport> {
+        let mut st = State::default();
+        let mut buf = [0u8; 2048];
+        let peer = match tokio::time::timeout(opts.wait_for_bridge, self.socket.recv_from(&mut buf))
+            .await
+        {
+            Ok(Ok((n, peer))) => {
+                st.on_datagram(&buf[..n], &self.socket, peer, opts).await;
+                peer
+            }
+            Ok(Err(e)) => return Err(e),
+            Err(_) => {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::TimedOut,
+                    "the bridge sent nothing",
+                ))
+            }
+        };
+        let start = Instant::now();
+        let t0 = self.records.first().map_or(0, |r| r.0);
+        let speed = opts.speed.max(1e-3);
+        let mut i = 0;
+        let end = loop {
+            let due = self.records.get(i).map(|(t, _)| {
+                let log_s = t.saturating_sub(t0) as f64 * 1e-6;
+                start + Duration::from_secs_f64(log_s / speed)
+            });
+            let Some(due) = due else {
+                break Instant::now() + opts.linger;
+            };
+            if Instant::now() >= due {
+                let (t, frame) = self.records[i];
+                i += 1;
+                let log_s = t.saturating_sub(t0) as f64 * 1e-6;
+                if let Some((a, b)) = opts.silence {
+                    if log_s >= a && log_s < b {
+                        continue;
+                    }
+                }
+                st.log_s = log_s;
+                st.on_played(t, &frame);
+                self.socket.send_to(frame.as_bytes(), peer).await?;
+                continue;
+            }
+            tokio::select! {
+                _ = tokio::time::sleep_until(due) => {}
+                r = self.socket.recv_from(&mut buf) => {
+                    let (n, from) = r?;
+                    st.on_datagram(&buf[..n], &self.socket, from, opts).await;
+                }
+            }
+        };
+        loop {
+            tokio::select! {
+                _ = tokio::time::sleep_until(end) => break,
+                r = self.socket.recv_from(&mut buf) => {
+                    let (n, from) = r?;
+                    st.on_datagram(&buf[..n], &self.socket, from, opts).await;
+                }
+            }
+        }
+        st.report.records_played = i as u64;
+        st.report.log_duration_s = st.log_s;
+        st.report.wall_s = start.elapsed().as_secs_f64();
+        st.finish();
+        Ok(st.report)
+    }
+}
+
+#[derive(Default)]
+struct State {
+    report: StandinReport,
+    log_s: f64,
+    /// The autopilot's ids, from the log's first HEARTBEAT.
+    autopilot: Option<(u8, u8)>,
+    last_attitude: Option<(f64, f64)>,
+    /// (boot s of the ATTITUDE before it, yaw, roll, pitch) per SIMSTATE.
+    truth: Vec<(f64, f64)>,
+    last_truth: Option<(f64, f64, f64)>,
+    position: Option<(f64, f64, f64)>,
+    declination: Option<(f64, f64)>,
+    outage_start: Option<f64>,
+}
+
+impl State {
+    fn on_played(&mut self, t_us: u64, frame: &Frame) {
+        let Ok(msg) = frame.parse() else {
+            return;
+        };
+        let h = frame.header();
+        let in_outage = self.outage_start.is_some();
+        match msg {
+            MavMessage::HEARTBEAT(_) if self.autopilot.is_none() => {
+                self.autopilot = Some((h.system_id as u8, h.component_id));
+            }
+            MavMessage::ATTITUDE(a) => {
+                self.last_attitude = Some((f64::from(a.time_boot_ms) * 1e-3, f64::from(a.yaw)));
+            }
+            MavMessage::SIMSTATE(s) => {
+                let (roll, pitch, yaw) = (f64::from(s.roll), f64::from(s.pitch), f64::from(s.yaw));
+                if let Some((boot_s, att_yaw)) = self.last_attitude {
+                    self.truth.push((boot_s, yaw));
+                    if in_outage {
+                        self.report.autopilot_outage.add(angle::diff(att_yaw, yaw));
+                    }
+                }
+                self.last_truth = Some((roll, pitch, yaw));
+            }
+            MavMessage::GPS_RAW_INT(g) => {
+                let fix = g.fix_type as u8;
+                if fix >= 3 {
+                    self.position = Some((
+                        f64::from(g.lat) * 1e-7,
+                        f64::from(g.lon) * 1e-7,
+                        f64::from(g.alt) * 1e-3,
+                    ));
+                    if let Some(s) = self.outage_start.take() {
+                        self.report.gps_outages.push((s, self.log_s));
+                    }
+                } else if self.outage_start.is_none() && self.position.is_some() {
+                    self.outage_start = Some(self.log_s);
+                }
+            }
+            MavMessage::RAW_IMU(m) if in_outage => {
+                let (Some((roll, pitch, yaw)), Some((lat, lon, alt))) =
+                    (self.last_truth, self.position)
+                else {
+                    return;
+                };
+                let decl = match self.declination {
+                    Some((d, _)) => d,
+                    None => {
+                        let Some(f) = heading::earth_field(lat, lon, alt, t_us as f64 * 1e-6)
+                        else {
+                            return;
+                        };
+                        self.declination = Some((f.declination_rad, 0.0));
+                        f.declination_rad
+                    }
+                };
+                let field = [f64::from(m.xmag), f64::from(m.ymag), f64::from(m.zmag)];
+                let raw = heading::magnetic_heading(field, roll, pitch) + decl;
+                self.report.raw_outage.add(angle::diff(raw, yaw));
+            }
+            _ => {}
+        }
+    }
+
+    async fn on_datagram(
+        &mut self,
+        bytes: &[u8],
+        socket: &UdpSocket,
+        from: SocketAddr,
+        opts: &StandinOptions,
+    ) {
+        // A datagram may hold several packets; the tlog decoder frames them
+        // once each is given a record timestamp.
+        let mut d = TlogDecoder::new();
+        let mut framed = Vec::with_capacity(bytes.len() + 8);
+        let mut rest = bytes;
+        while !rest.is_empty() {
+            let n = packet_len(rest).unwrap_or(rest.len()).min(rest.len());
+            framed.extend_from_slice(&crate::tlog::MIN_TIME_USEC.to_be_bytes());
+            framed.extend_from_slice(&rest[..n]);
+            rest = &rest[n..];
+        }
+        d.push(&framed);
+        d.finish();
+        while let Some(r) = d.next_record() {
+            match r.frame.parse() {
+                Ok(msg) => {
+                    self.on_reply(r.frame.header(), msg, socket, from, opts)
+                        .await
+                }
+                Err(_) => self.report.undecodable += 1,
+            }
+        }
+    }
+
+    async fn on_reply(
+        &mut self,
+        h: MavHeader,
+        msg: MavMessage,
+        socket: &UdpSocket,
+        from: SocketAddr,
+        opts: &StandinOptions,
+    ) {
+        let ack = |command| {
+            MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                command,
+                result: MavResult::MAV_RESULT_ACCEPTED,
+                progress: 0,
+                result_param2: 0,
+                target_system: h.system_id as u8,
+                target_component: h.component_id,
+            })
+        };
+        let reply = match msg {
+            MavMessage::HEARTBEAT(hb) => {
+                self.report.heartbeats.push((
+                    h.system_id as u8,
+                    h.component_id,
+                    hb.mavtype as u8,
+                    hb.autopilot as u8,
+                ));
+                None
+            }
+            MavMessage::COMMAND_LONG(c) => match c.command {
+                MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
+                    self.report
+                        .interval_requests
+                        .push((c.param1 as u32, c.param2));
+                    opts.ack_intervals.then(|| ack(c.command))
+                }
+                MavCmd::MAV_CMD_SET_EKF_SOURCE_SET => {
+                    self.report.source_sets.push((self.log_s, c.param1 as u8));
+                    opts.ack_source_set.then(|| ack(c.command))
+                }
+                _ => None,
+            },
+            MavMessage::REQUEST_DATA_STREAM(r) => {
+                self.report
+                    .data_stream_requests
+                    .push((r.req_stream_id as u8, r.req_message_rate));
+                None
+            }
+            MavMessage::VISION_POSITION_ESTIMATE(v) => {
+                self.report.headings.push(Heading {
+                    log_s: self.log_s,
+                    boot_s: v.usec as f64 * 1e-6,
+                    yaw_rad: f64::from(v.yaw),
+                    variance_rad2: f64::from(v.covariance[20]),
+                    truth_rad: None,
+                    component_id: h.component_id,
+                });
+                None
+            }
+            _ => None,
+        };
+        if let (Some(m), Some((sys, comp))) = (reply, self.autopilot) {
+            let header = MavHeader {
+                system_id: u32::from(sys),
+                component_id: comp,
+                sequence: 0,
+            };
+            let f = Frame::encode(MavlinkVersion::V2, header, &m);
+            // A lost ACK is what the bridge's retries are for.
+            let _ = socket.send_to(f.as_bytes(), from).await;
+        }
+    }
+
+    /// Scores each heading against the truth interpolated at its boot time.
+    fn finish(&mut self) {
+        if let Some(s) = self.outage_start.take() {
+            self.report.gps_outages.push((s, self.log_s));
+        }
+        self.truth.sort_by(|a, b| a.0.total_cmp(&b.0));
+        for h in &mut self.report.headings {
+            let i = self.truth.partition_point(|&(t, _)| t < h.boot_s);
+            h.truth_rad = match (
+                i.checked_sub(1).and_then(|k| self.truth.get(k)),
+                self.truth.get(i),
+            ) {
+                (Some(&(t0, y0)), Some(&(t1, y1))) if t1 - t0 < 1.0 && t1 > t0 => {
+                    Some(angle::lerp(y0, y1, (h.boot_s - t0) / (t1 - t0)))
+                }
+                (_, Some(&(t1, y1))) if (t1 - h.boot_s).abs() < 0.05 => Some(y1),
+                _ => None,
+            };
+        }
+    }
+}
+
+/// The length of the MAVLink packet at the start of `b`, if it starts with one.
+fn packet_len(b: &[u8]) -> Option<usize> {
+    match (b.first(), b.get(1), b.get(2)) {
+        (Some(&crate::tlog::STX_V1), Some(&len), _) => Some(6 + len as usize + 2),
+        (Some(&crate::tlog::STX_V2), Some(&len), Some(&flags)) => Some(
+            10 + len as usize
+                + 2
+                + if flags & crate::tlog::IFLAG_SIGNED != 0 {
+                    13
+                } else {
+                    0
+                },
+        ),
+        _ => None,
+    }
+}

@@ -1,0 +1,185 @@
+//! The live bridge end to end: the real `live::run` against a stand-in
+//! autopilot on 127.0.0.1 that plays a simulated log faster than real time
+//! and records what comes back; the binary's start-up errors and SIGTERM.
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use magbridge::config::Config;
+use magbridge::live::standin::{records_from_tlog, Standin, StandinOptions, StandinReport};
+use magbridge::live::{self, RunSummary};
+use magbridge::sim::{self, Scenario, SimOptions};
+use magbridge::tlog::{Frame, TlogWriter};
+
+fn simulated(seconds: f64, outages: Vec<(f64, f64)>) -> Vec<(u64, Frame)> {
+    let opts = SimOptions {
+        scenario: Scenario::CarLoop,
+        seconds: Some(seconds),
+        seed: 1,
+        outages,
+    };
+    let mut w = TlogWriter::new(Vec::new());
+    sim::simulate(&opts, &mut w).unwrap();
+    records_from_tlog(&w.finish().unwrap())
+}
+
+/// Plays `records` to a real `run` and returns what each side saw.
+async fn play(
+    records: Vec<(u64, Frame)>,
+    cfg: Config,
+    opts: StandinOptions,
+) -> (StandinReport, RunSummary) {
+    let (standin, addr) = Standin::bind(records).await.unwrap();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let url = format!("udpout:{addr}");
+    let bridge = tokio::spawn(async move {
+        live::run(cfg, &url, async {
+            let _ = stop_rx.await;
+        })
+        .await
+    });
+    let report = standin.play(&opts).await.unwrap();
+    stop_tx.send(()).unwrap();
+    let summary = bridge.await.unwrap().unwrap();
+    (report, summary)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn run_against_a_standin_autopilot_sends_heading_through_the_outage() {
+    const OUTAGE: (f64, f64) = (240.0, 290.0);
+    let mut cfg = Config::embedded();
+    cfg.output.switch_source_set = true;
+    let opts = StandinOptions {
+        speed: 30.0,
+        ..Default::default()
+    };
+    let (r, s) = play(simulated(320.0, vec![OUTAGE]), cfg, opts).await;
+
+    // A MAVLink citizen: heartbeats at 1 Hz of wall time, from component 197 of type 18.
+    let ours: Vec<_> = r.heartbeats.iter().filter(|h| h.1 == 197).collect();
+    assert_eq!(ours.len(), r.heartbeats.len(), "{:?}", r.heartbeats);
+    assert!(
+        ours.iter().all(|h| h.0 == 1 && h.2 == 18 && h.3 == 8),
+        "{ours:?}"
+    );
+    assert!(
+        ours.len() as f64 >= r.wall_s - 1.5,
+        "{} heartbeats in {:.1} s",
+        ours.len(),
+        r.wall_s
+    );
+    let ids: Vec<u32> = r.interval_requests.iter().map(|q| q.0).collect();
+    assert_eq!(ids, vec![27, 30, 24, 1], "each acknowledged at once");
+    assert_eq!(r.interval_requests[0].1, 100_000.0, "RAW_IMU at 10 Hz");
+    assert!(r.data_stream_requests.is_empty());
+
+    // Nothing before the outage, which the log's own GPS_RAW_INT shows.
+    assert_eq!(r.gps_outages.len(), 1);
+    let (a, b) = r.gps_outages[0];
+    assert!(
+        (a - OUTAGE.0).abs() < 0.5 && (b - OUTAGE.1).abs() < 0.5,
+        "{a} {b}"
+    );
+    let first = r.headings.first().map(|h| h.log_s).unwrap();
+    assert!(first >= a && first < a + 1.0, "first heading at {first}");
+    assert!(r.headings.iter().all(|h| h.component_id == 197));
+
+    // Through the whole outage at ≥ 8 Hz of log time, as accurate as replay.
+    let inside: Vec<_> = r.headings.iter().filter(|h| h.log_s < b).collect();
+    let rate = inside.len() as f64 / (b - a);
+    assert!(rate >= 8.0, "{rate} Hz");
+    let e = r.heading_errors((a, f64::INFINITY)).summary();
+    assert!(e.rms.unwrap() <= 1.5, "{e:?}");
+    assert!(e.n as f64 >= 0.9 * r.headings.len() as f64, "scored {e:?}");
+
+    // Source set 2 within 2 s of the outage's start, back to 1 once GPS is healthy.
+    assert_eq!(r.source_sets.len(), 2, "{:?}", r.source_sets);
+    assert_eq!(r.source_sets[0].1, 2);
+    assert!(r.source_sets[0].0 - a <= 2.0, "{:?}", r.source_sets);
+    assert_eq!(r.source_sets[1].1, 1);
+    assert!(r.source_sets[1].0 > b, "{:?}", r.source_sets);
+    assert_eq!(s.source_sets.iter().filter(|x| x.2).count(), 2);
+    assert_eq!(s.counters.sent, r.headings.len() as u64);
+    assert_eq!(s.link.malformed, 0);
+    assert_eq!(s.link.silences, 0);
+}
+
+/// Paused time: the retries, the fallback and the link timeout happen in
+/// virtual time, so the test waits for none of them.
+#[tokio::test(start_paused = true)]
+async fn no_acks_fall_back_and_a_silent_autopilot_is_reported_then_resumed() {
+    let cfg = Config::embedded();
+    let opts = StandinOptions {
+        speed: 5.0,
+        ack_intervals: false,
+        silence: Some((30.0, 50.0)),
+        ..Default::default()
+    };
+    let (r, s) = play(simulated(80.0, Vec::new()), cfg, opts).await;
+    assert_eq!(r.interval_requests.len(), 12, "{:?}", r.interval_requests);
+    // RAW_SENS 1, EXTENDED_STATUS 2, EXTRA1 10.
+    let groups: Vec<u8> = r.data_stream_requests.iter().map(|d| d.0).collect();
+    assert_eq!(groups, vec![1, 2, 10]);
+    assert_eq!(s.link.silences, 1, "{:?}", s.link);
+    // Heartbeats go on through the silence (4 s of wall time).
+    assert!(r.heartbeats.len() as f64 >= r.wall_s - 1.5);
+    // Heard again afterwards: training went on once GPS was healthy again
+    // (10 s of good reports after 50 s): 20 s before the silence, 20 s after.
+    assert!(s.training_samples > 350, "{}", s.training_samples);
+    assert!(r.headings.is_empty(), "GPS healthy: nothing sent");
+}
+
+fn magbridge(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_magbridge"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn assert_exit2_naming(o: &std::process::Output, needle: &str) {
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert_eq!(e.trim().lines().count(), 1, "{e}");
+    assert!(e.contains(needle), "{e}");
+}
+
+#[test]
+fn a_bad_url_a_missing_serial_device_and_a_port_in_use_exit_2_naming_them() {
+    let o = magbridge(&["run", "--connect", "carrier-pigeon:loft:1"]);
+    assert_exit2_naming(&o, "carrier-pigeon:loft:1");
+    let o = magbridge(&[
+        "run",
+        "--connect",
+        "serial:/dev/magbridge-no-such-tty:57600",
+    ]);
+    assert_exit2_naming(&o, "/dev/magbridge-no-such-tty");
+    let taken = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let url = format!("udpin:{}", taken.local_addr().unwrap());
+    let o = magbridge(&["run", "--connect", &url]);
+    assert_exit2_naming(&o, &url);
+}
+
+#[test]
+fn sigterm_exits_0_within_2_s() {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_magbridge"))
+        .args(["run", "--connect", "udpin:127.0.0.1:0"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let sent = Instant::now();
+    let k = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(k.success());
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            assert!(status.success(), "{status:?}");
+            break;
+        }
+        assert!(sent.elapsed() < Duration::from_secs(2), "still running");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
