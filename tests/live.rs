@@ -108,7 +108,10 @@ async fn run_against_a_standin_autopilot_sends_heading_through_the_outage() {
 /// virtual time, so the test waits for none of them.
 #[tokio::test(start_paused = true)]
 async fn no_acks_fall_back_and_a_silent_autopilot_is_reported_then_resumed() {
-    let cfg = Config::embedded();
+    let dir = tempfile::tempdir().unwrap();
+    let status_file = dir.path().join("status.json");
+    let mut cfg = Config::embedded();
+    cfg.state.status_file = Some(status_file.clone());
     let opts = StandinOptions {
         speed: 5.0,
         ack_intervals: false,
@@ -127,6 +130,12 @@ async fn no_acks_fall_back_and_a_silent_autopilot_is_reported_then_resumed() {
     // (10 s of good reports after 50 s): 20 s before the silence, 20 s after.
     assert!(s.training_samples > 350, "{}", s.training_samples);
     assert!(r.headings.is_empty(), "GPS healthy: nothing sent");
+    // The status file, rewritten every 10 s and at shutdown, says the same.
+    let status: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&status_file).unwrap()).unwrap();
+    assert_eq!(status["gps"], "healthy", "{status}");
+    assert_eq!(status["training_samples"], s.training_samples);
+    assert_eq!(status["sent"], 0);
 }
 
 fn magbridge(args: &[&str]) -> std::process::Output {

@@ -1,0 +1,184 @@
+#!/usr/bin/env python3
+"""A second, independent stand-in autopilot written with pymavlink.
+
+Plays a .tlog with a real GPS loss over UDP at SPEED x real time to
+`magbridge run`, answers COMMAND_LONG with COMMAND_ACK, and checks what comes
+back against the log's SIMSTATE truth: heartbeats from component 197 of type
+18, interval requests for RAW_IMU, ATTITUDE and GPS_RAW_INT, headings at
+>= 8 Hz of log time through the outage with RMS <= 1.5 deg, source set 2
+within 2 s of the outage's start and set 1 after it, exit 0 on SIGTERM.
+
+usage: live_peer.py MAGBRIDGE LOG.tlog [SPEED]
+"""
+
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as apm
+
+
+def wrap(a):
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def main():
+    binary, log = sys.argv[1], sys.argv[2]
+    speed = float(sys.argv[3]) if len(sys.argv) > 3 else 10.0
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    cfg = tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False)
+    cfg.write("[output]\nswitch_source_set = true\n")
+    cfg.close()
+    child = subprocess.Popen(
+        [binary, "run", "--config", cfg.name, "--connect", f"udpout:127.0.0.1:{port}"],
+        stdout=subprocess.DEVNULL,
+    )
+    failures = []
+    try:
+        sock.settimeout(10.0)
+        data, peer = sock.recvfrom(4096)
+        sock.setblocking(False)
+        parser = apm.MAVLink(None, srcSystem=1, srcComponent=1)
+        parser.robust_parsing = True
+        ours = apm.MAVLink(None, srcSystem=1, srcComponent=1)
+        got = {"hb": [], "interval": [], "sets": [], "vpe": []}
+        state = {"log_s": 0.0}
+
+        def handle(buf):
+            for m in parser.parse_buffer(buf) or []:
+                t = m.get_type()
+                if t == "HEARTBEAT":
+                    got["hb"].append((m.get_srcComponent(), m.type, m.autopilot))
+                elif t == "COMMAND_LONG":
+                    if m.command == apm.MAV_CMD_SET_MESSAGE_INTERVAL:
+                        got["interval"].append(int(m.param1))
+                    elif m.command == 42007:
+                        got["sets"].append((state["log_s"], int(m.param1)))
+                    ack = ours.command_ack_encode(
+                        m.command, apm.MAV_RESULT_ACCEPTED, 0, 0,
+                        m.get_srcSystem(), m.get_srcComponent())
+                    sock.sendto(ack.pack(ours), peer)
+                elif t == "VISION_POSITION_ESTIMATE":
+                    got["vpe"].append((state["log_s"], m.usec * 1e-6, m.yaw))
+
+        handle(data)
+        mlog = mavutil.mavlink_connection(log, dialect="ardupilotmega")
+        truth = []  # (boot s of the ATTITUDE before it, SIMSTATE yaw)
+        last_att = None
+        fix_bad_since, outages = None, []
+        t0, start = None, time.monotonic()
+        while True:
+            m = mlog.recv_msg()
+            if m is None:
+                break
+            if m.get_type() == "BAD_DATA":
+                continue
+            ts = m._timestamp
+            if t0 is None:
+                t0 = ts
+            log_s = ts - t0
+            while True:
+                wait = start + log_s / speed - time.monotonic()
+                try:
+                    handle(sock.recv(4096))
+                    continue
+                except BlockingIOError:
+                    pass
+                if wait <= 0:
+                    break
+                time.sleep(min(wait, 0.002))
+            state["log_s"] = log_s
+            t = m.get_type()
+            if t == "ATTITUDE":
+                last_att = m.time_boot_ms * 1e-3
+            elif t == "SIMSTATE" and last_att is not None:
+                truth.append((last_att, m.yaw))
+            elif t == "GPS_RAW_INT":
+                if m.fix_type < 3 and fix_bad_since is None:
+                    fix_bad_since = log_s
+                elif m.fix_type >= 3 and fix_bad_since is not None:
+                    outages.append((fix_bad_since, log_s))
+                    fix_bad_since = None
+            sock.sendto(m.get_msgbuf(), peer)
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end:
+            try:
+                handle(sock.recv(4096))
+            except BlockingIOError:
+                time.sleep(0.005)
+        wall = time.monotonic() - start
+
+        child.send_signal(signal.SIGTERM)
+        t_term = time.monotonic()
+        try:
+            rc = child.wait(timeout=2.0)
+        except subprocess.TimeoutExpired:
+            rc = None
+            failures.append("still running 2 s after SIGTERM")
+        if rc not in (0, None):
+            failures.append(f"exit code {rc} after SIGTERM")
+
+        hb = got["hb"]
+        if not hb or any(h != (197, 18, 8) for h in hb):
+            failures.append(f"heartbeats {set(hb)}")
+        if len(hb) < wall - 1.5:
+            failures.append(f"{len(hb)} heartbeats in {wall:.1f} s")
+        for want in (27, 30, 24):
+            if want not in got["interval"]:
+                failures.append(f"no SET_MESSAGE_INTERVAL for {want}: {got['interval']}")
+        if len(outages) != 1:
+            failures.append(f"expected one GPS outage in the log, found {outages}")
+            outages = outages or [(0.0, 0.0)]
+        a, b = outages[0]
+        truth.sort()
+        tt = [x[0] for x in truth]
+        import bisect
+
+        errs, inside = [], 0
+        for log_s, boot_s, yaw in got["vpe"]:
+            if log_s < a:
+                failures.append(f"heading at {log_s:.1f} s, before the outage")
+                break
+            inside += log_s < b
+            i = bisect.bisect_left(tt, boot_s)
+            if 0 < i < len(truth) and truth[i][0] - truth[i - 1][0] < 1.0:
+                (t0_, y0), (t1_, y1) = truth[i - 1], truth[i]
+                f = (boot_s - t0_) / (t1_ - t0_) if t1_ > t0_ else 1.0
+                tr = wrap(y0 + f * wrap(y1 - y0))
+                errs.append(wrap(yaw - tr))
+        rate = inside / (b - a) if b > a else 0.0
+        rms = math.degrees(math.sqrt(sum(e * e for e in errs) / len(errs))) if errs else float("nan")
+        mx = math.degrees(max(abs(e) for e in errs)) if errs else float("nan")
+        if rate < 8.0:
+            failures.append(f"{rate:.1f} Hz of headings in the outage")
+        if not rms <= 1.5:
+            failures.append(f"sent RMS {rms:.2f} deg")
+        sets = got["sets"]
+        if len(sets) < 2 or sets[0][1] != 2 or sets[0][0] - a > 2.0 or sets[-1][1] != 1 or sets[-1][0] < b:
+            failures.append(f"source sets {sets} for outage {a:.1f}-{b:.1f} s")
+        print(f"pymavlink peer: {log} at {speed:g}x: {len(hb)} heartbeats (197/18), "
+              f"intervals {got['interval']}, outage {a:.1f}-{b:.1f} s, {len(got['vpe'])} headings "
+              f"({rate:.1f} Hz in the outage), RMS {rms:.2f} deg / max {mx:.2f} deg (n = {len(errs)}), "
+              f"source sets {[(round(t, 1), s) for t, s in sets]}, exit {rc} "
+              f"{time.monotonic() - t_term:.2f} s after SIGTERM")
+    finally:
+        if child.poll() is None:
+            child.kill()
+        os.unlink(cfg.name)
+    if failures:
+        for f in failures:
+            print("FAIL:", f)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()
