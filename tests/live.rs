@@ -116,6 +116,7 @@ async fn no_acks_fall_back_and_a_silent_autopilot_is_reported_then_resumed() {
         speed: 5.0,
         ack_intervals: false,
         silence: Some((30.0, 50.0)),
+        garbage_every: Some(50),
         ..Default::default()
     };
     let (r, s) = play(simulated(80.0, Vec::new()), cfg, opts).await;
@@ -130,6 +131,9 @@ async fn no_acks_fall_back_and_a_silent_autopilot_is_reported_then_resumed() {
     // (10 s of good reports after 50 s): 20 s before the silence, 20 s after.
     assert!(s.training_samples > 350, "{}", s.training_samples);
     assert!(r.headings.is_empty(), "GPS healthy: nothing sent");
+    // Garbage on the link is skipped (and what frames but does not decode, counted).
+    assert!(r.garbage_sent >= 40, "{}", r.garbage_sent);
+    assert!(s.link.malformed > 0, "{:?}", s.link);
     // The status file, rewritten every 10 s and at shutdown, says the same.
     let status: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&status_file).unwrap()).unwrap();

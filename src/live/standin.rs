@@ -37,6 +37,9 @@ pub struct StandinOptions {
     pub linger: Duration,
     /// Stop playing (stay silent) from this log time to that one, seconds: a link fault.
     pub silence: Option<(f64, f64)>,
+    /// Send a datagram of garbage (random bytes with MAVLink start markers,
+    /// and a packet of an unknown message id) after every this many records.
+    pub garbage_every: Option<usize>,
 }
 
 impl Default for StandinOptions {
@@ -48,6 +51,7 @@ impl Default for StandinOptions {
             wait_for_bridge: Duration::from_secs(10),
             linger: Duration::from_millis(300),
             silence: None,
+            garbage_every: None,
         }
     }
 }
@@ -88,6 +92,7 @@ pub struct StandinReport {
     pub raw_outage: ErrorStats,
     pub autopilot_outage: ErrorStats,
     pub undecodable: u64,
+    pub garbage_sent: u64,
 }
 
 impl StandinReport {
@@ -184,6 +189,10 @@ impl Standin {
                 st.log_s = log_s;
                 st.on_played(t, &frame);
                 self.socket.send_to(frame.as_bytes(), peer).await?;
+                if opts.garbage_every.is_some_and(|n| n > 0 && i % n == 0) {
+                    self.socket.send_to(&garbage(i as u64), peer).await?;
+                    st.report.garbage_sent += 1;
+                }
                 continue;
             }
             tokio::select! {
@@ -430,4 +439,33 @@ fn packet_len(b: &[u8]) -> Option<usize> {
         ),
         _ => None,
     }
+}
+
+/// Bytes no autopilot would send: random, sprinkled with start markers, and a
+/// well-framed v2 packet of a message id no dialect has.
+fn garbage(seed: u64) -> Vec<u8> {
+    let mut rng = crate::rng::SplitMix64::new(seed);
+    let mut b: Vec<u8> = (0..64).map(|_| (rng.next_u64() & 0xFF) as u8).collect();
+    b[5] = crate::tlog::STX_V2;
+    b[30] = crate::tlog::STX_V1;
+    let mut unknown = vec![
+        crate::tlog::STX_V2,
+        4,
+        0,
+        0,
+        0,
+        1,
+        1,
+        0x3F,
+        0x9C,
+        0x00,
+        1,
+        2,
+        3,
+        4,
+    ];
+    let crc = mavlink::calculate_crc(&unknown[1..], 0);
+    unknown.extend_from_slice(&crc.to_le_bytes());
+    b.extend_from_slice(&unknown);
+    b
 }
