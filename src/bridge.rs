@@ -485,15 +485,14 @@ impl Bridge {
     }
 
     fn process_mag(&mut self, p: PendingMag, att: Attitude, obs: &mut dyn Observer) {
-        let declination = match self.cfg.heading.declination_deg {
-            Some(d) => d.to_radians(),
-            None => match self.earth_field() {
-                Some(f) => f.declination_rad,
-                None => {
-                    self.counters.mag_skipped_no_declination += 1;
-                    return;
-                }
-            },
+        let wmm = self.earth_field();
+        let declination = match (self.cfg.heading.declination_deg, wmm) {
+            (Some(d), _) => d.to_radians(),
+            (None, Some(f)) => f.declination_rad,
+            (None, None) => {
+                self.counters.mag_skipped_no_declination += 1;
+                return;
+            }
         };
         let raw = angle::wrap_pi(
             heading::magnetic_heading(p.field, att.roll_rad, att.pitch_rad) + declination,
@@ -502,6 +501,17 @@ impl Bridge {
             self.counters.mag_skipped_invalid += 1;
             return;
         }
+        // A configured declination overrides the WMM's: turn the horizontal
+        // field to it, so field models and the raw heading agree on north.
+        let earth_ned = wmm.map(|f| {
+            let [n, e, d] = f.ned_mgauss;
+            let horizontal = n.hypot(e);
+            [
+                horizontal * declination.cos(),
+                horizontal * declination.sin(),
+                d,
+            ]
+        });
         let x = CompInput {
             t_s: p.t_s,
             raw_heading_rad: raw,
@@ -509,6 +519,8 @@ impl Bridge {
             pitch_rad: att.pitch_rad,
             field_body_mgauss: p.field,
             current_a: self.current_a,
+            declination_rad: declination,
+            earth_field_ned_mgauss: earth_ned,
         };
         let compensated = self.model.predict(&x);
         let gps = self.gps.state();

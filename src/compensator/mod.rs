@@ -22,6 +22,12 @@ pub struct CompInput {
     pub field_body_mgauss: [f64; 3],
     /// Battery current where the autopilot reports it.
     pub current_a: Option<f64>,
+    /// Declination added to the magnetic heading to make `raw_heading_rad`.
+    pub declination_rad: f64,
+    /// The Earth's field where the vehicle is (WMM, north/east/down, mG), its
+    /// horizontal part turned to `declination_rad` when that is configured;
+    /// `None` without a position. Models of the field itself need it.
+    pub earth_field_ned_mgauss: Option<[f64; 3]>,
 }
 
 /// A heading with its uncertainty.

@@ -1100,6 +1100,8 @@ mod tests {
             pitch_rad: 0.0,
             field_body_mgauss: [0.0; 3],
             current_a: None,
+            declination_rad: 0.0,
+            earth_field_ned_mgauss: None,
         }
     }
 
