@@ -6,6 +6,8 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::compensator::deviation::DeviationConfig;
+use crate::compensator::field::FieldConfig;
 use crate::compensator::paper::PaperConfig;
 pub use crate::config_error::{check_range, ConfigError};
 use crate::wavelet::WaveletDenoiser;
@@ -109,6 +111,10 @@ pub enum ModelKind {
     /// The paper's network: heading in, heading out, trained by a global EKF.
     #[default]
     Paper,
+    /// The classical five-term deviation curve, fitted by recursive least squares.
+    Deviation5,
+    /// Online 3-D field calibration (hard, soft iron, current) against the WMM field.
+    Field,
 }
 
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
@@ -116,6 +122,8 @@ pub enum ModelKind {
 pub struct CompensatorConfig {
     pub model: ModelKind,
     pub paper: PaperConfig,
+    pub deviation5: DeviationConfig,
+    pub field: FieldConfig,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -261,6 +269,8 @@ impl Config {
         check_range("gps.max_h_acc_m", g.max_h_acc_m, 0.01, 1000.0)?;
         check_range("gps.max_vel_acc_m_s", g.max_vel_acc_m_s, 0.01, 100.0)?;
         self.compensator.paper.validate()?;
+        self.compensator.deviation5.validate()?;
+        self.compensator.field.validate()?;
         let r = &self.readiness;
         check_range("readiness.min_samples", r.min_samples as f64, 1.0, 1e7)?;
         check_range("readiness.min_sectors", r.min_sectors as f64, 0.0, 12.0)?;
@@ -313,6 +323,28 @@ mod tests {
             .to_string();
         assert!(e.starts_with("c.toml: "), "{e}");
         assert!(e.contains("rat_hz"), "{e}");
+    }
+
+    #[test]
+    fn every_model_is_named_in_snake_case_and_builds() {
+        for (name, kind) in [
+            ("raw", ModelKind::Raw),
+            ("paper", ModelKind::Paper),
+            ("deviation5", ModelKind::Deviation5),
+            ("field", ModelKind::Field),
+        ] {
+            let text = format!("[compensator]\nmodel = \"{name}\"\n");
+            let cfg = Config::from_toml_str(&text, Path::new("c.toml")).unwrap();
+            assert_eq!(cfg.compensator.model, kind);
+            assert_eq!(crate::compensator::build(&cfg.compensator).name(), name);
+        }
+        let e = Config::from_toml_str("[compensator.field]\nforgetting = 2\n", Path::new("c.toml"))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "c.toml: compensator.field.forgetting = 2: must be between 0.9 and 1"
+        );
     }
 
     #[test]

@@ -23,6 +23,20 @@ pub fn level_field(field_body: [f64; 3], roll_rad: f64, pitch_rad: f64) -> [f64;
     [xh, yh, zv]
 }
 
+/// The body-frame (FRD) view of an NED vector at the given attitude (ZYX
+/// Euler angles): `R_bnᵀ · v` with `R_bn = Rz(yaw) Ry(pitch) Rx(roll)`.
+pub fn ned_to_body(v_ned: [f64; 3], roll_rad: f64, pitch_rad: f64, yaw_rad: f64) -> [f64; 3] {
+    let (sr, cr) = roll_rad.sin_cos();
+    let (sp, cp) = pitch_rad.sin_cos();
+    let (sy, cy) = yaw_rad.sin_cos();
+    let [n, e, d] = v_ned;
+    [
+        cp * cy * n + cp * sy * e - sp * d,
+        (sr * sp * cy - cr * sy) * n + (sr * sp * sy + cr * cy) * e + sr * cp * d,
+        (cr * sp * cy + sr * sy) * n + (cr * sp * sy - sr * cy) * e + cr * cp * d,
+    ]
+}
+
 /// Magnetic heading of a body-frame field at the given roll and pitch, in (−π, π].
 pub fn magnetic_heading(field_body: [f64; 3], roll_rad: f64, pitch_rad: f64) -> f64 {
     let [xh, yh, _] = level_field(field_body, roll_rad, pitch_rad);
@@ -160,6 +174,19 @@ mod tests {
                 "{r} {p} {y}: {}",
                 h.to_degrees()
             );
+        }
+    }
+
+    #[test]
+    fn ned_to_body_agrees_with_the_rotation_matrix() {
+        for &(r, p, y) in &[(20.0, -10.0, 30.0), (-35.0, 25.0, -170.0)] {
+            let (r, p, y) = (deg(r), deg(p), deg(y));
+            let want = body_field(180.0, 450.0, r, p, y);
+            let got = ned_to_body([180.0, 0.0, 450.0], r, p, y);
+            for k in 0..3 {
+                assert!((got[k] - want[k]).abs() < 1e-9, "{got:?} vs {want:?}");
+            }
+            assert!(angle::diff(magnetic_heading(got, r, p), y).abs() < 1e-9);
         }
     }
 

@@ -13,7 +13,10 @@
 //! - [`align`]: attitude interpolated to the magnetometer's time.
 //! - [`gps`]: the GPS health state machine.
 //! - [`compensator`]: the compensator trait and the models behind it
-//!   ([`compensator::paper`]: the paper's network trained by a global EKF).
+//!   ([`compensator::paper`]: the paper's network trained by a global EKF;
+//!   [`compensator::deviation`]: the five-term deviation curve by recursive least squares;
+//!   [`compensator::field`]: online hard/soft-iron and current calibration against the
+//!   WMM field; [`compensator::wls`]: the regularised weighted least squares both fit with).
 //! - [`wavelet`]: causal sliding-window Daubechies wavelet denoiser, one per field axis.
 //! - [`readiness`]: when a model has earned the right to send heading.
 //! - [`bridge`]: the sans-I/O core: message in, messages to send out.

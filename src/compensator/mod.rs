@@ -4,8 +4,11 @@
 //! Each model sits behind [`Compensator`], so replay, the live bridge and the
 //! evaluation harness can swap them by configuration.
 
+pub mod deviation;
+pub mod field;
 pub mod paper;
 pub mod raw;
+pub mod wls;
 
 /// One magnetometer sample, tilt-compensated and with its context, as a
 /// compensator sees it. Angles in radians, NED / body FRD.
@@ -66,5 +69,9 @@ pub fn build(cfg: &crate::config::CompensatorConfig) -> Box<dyn Compensator> {
     match cfg.model {
         crate::config::ModelKind::Raw => Box::new(raw::RawModel::default()),
         crate::config::ModelKind::Paper => Box::new(paper::PaperNet::new(&cfg.paper)),
+        crate::config::ModelKind::Deviation5 => {
+            Box::new(deviation::DeviationCurve::new(&cfg.deviation5))
+        }
+        crate::config::ModelKind::Field => Box::new(field::FieldModel::new(&cfg.field)),
     }
 }
