@@ -263,6 +263,11 @@ impl Bridge {
         self.readiness.innovation_rms_rad().map(f64::to_degrees)
     }
 
+    /// What the model has learned about the magnetometer, if it models the field.
+    pub fn calibration(&self) -> Option<compensator::field::Calibration> {
+        self.model.calibration()
+    }
+
     pub fn model_name(&self) -> &'static str {
         self.model.name()
     }

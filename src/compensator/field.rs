@@ -226,7 +226,7 @@ impl FieldModel {
     }
 
     /// `S`, `h`, `c` from the fitted inverse map; `None` while `A` is singular.
-    pub fn calibration(&self) -> Option<Calibration> {
+    pub fn learned(&self) -> Option<Calibration> {
         let t = self.fit.theta();
         let a = nalgebra::Matrix3::from_fn(|r, c| t[r][c]);
         let s = a.try_inverse()?;
@@ -384,6 +384,10 @@ impl Compensator for FieldModel {
             accepted: true,
         }
     }
+
+    fn calibration(&self) -> Option<Calibration> {
+        self.learned()
+    }
 }
 
 #[cfg(test)]
@@ -447,7 +451,7 @@ mod tests {
             let v = tumbling(k, &mut rng);
             f.train(&sample(&v, 1.0, &mut rng), v.yaw);
         }
-        let c = f.calibration().unwrap();
+        let c = f.learned().unwrap();
         for r in 0..3 {
             assert!((c.hard_iron_mgauss[r] - HARD[r]).abs() < 1.0, "{c:?}");
             assert!(

@@ -62,6 +62,12 @@ pub trait Compensator: Send {
     /// Learns from one sample and its reference heading (ATTITUDE.yaw while
     /// GPS is healthy).
     fn train(&mut self, x: &CompInput, reference_rad: f64) -> TrainOutcome;
+
+    /// What a model of the field has learned about the magnetometer; `None`
+    /// for models of the heading alone.
+    fn calibration(&self) -> Option<field::Calibration> {
+        None
+    }
 }
 
 /// The model the configuration chooses, untrained.
