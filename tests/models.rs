@@ -116,3 +116,53 @@ fn field_calibration_recovers_the_simulators_hard_and_soft_iron() {
 const HARD_TOL_MG: f64 = 20.0;
 const SST_TOL: f64 = 0.08;
 const S_TOL: f64 = 0.04;
+
+/// `cargo test --release --test models -- --ignored --nocapture`: ns per
+/// train and per predict of each model (a timing, not a check).
+#[test]
+#[ignore]
+fn time_train_and_predict() {
+    use magbridge::compensator::{build, CompInput};
+    use std::time::Instant;
+    let n = 200_000;
+    let inputs: Vec<(CompInput, f64)> = (0..n)
+        .map(|k| {
+            let t = k as f64 * 0.02;
+            let yaw = magbridge::angle::wrap_pi(0.3 * t);
+            let (roll, pitch) = (0.3 * (0.7 * t).sin(), 0.2 * (0.4 * t).cos());
+            let field = magbridge::heading::ned_to_body([240.0, 50.0, -520.0], roll, pitch, yaw);
+            let m = [
+                field[0] * 1.05 + 60.0,
+                field[1] * 0.96 - 40.0,
+                field[2] + 20.0,
+            ];
+            let decl = 50f64.atan2(240.0);
+            let raw = magbridge::heading::magnetic_heading(m, roll, pitch) + decl;
+            let x = CompInput {
+                t_s: t,
+                raw_heading_rad: magbridge::angle::wrap_pi(raw),
+                roll_rad: roll,
+                pitch_rad: pitch,
+                field_body_mgauss: m,
+                current_a: Some(10.0),
+                declination_rad: decl,
+                earth_field_ned_mgauss: Some([240.0, 50.0, -520.0]),
+            };
+            (x, yaw)
+        })
+        .collect();
+    for model in ["raw", "paper", "deviation5", "field"] {
+        let mut c = build(&config(model).compensator);
+        let t0 = Instant::now();
+        for (x, r) in &inputs {
+            std::hint::black_box(c.train(x, *r));
+        }
+        let train_ns = t0.elapsed().as_nanos() as f64 / n as f64;
+        let t0 = Instant::now();
+        for (x, _) in &inputs {
+            std::hint::black_box(c.predict(x));
+        }
+        let predict_ns = t0.elapsed().as_nanos() as f64 / n as f64;
+        eprintln!("{model}: train {train_ns:.0} ns, predict {predict_ns:.0} ns");
+    }
+}
