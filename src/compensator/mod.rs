@@ -4,8 +4,11 @@
 //! Each model sits behind [`Compensator`], so replay, the live bridge and the
 //! evaluation harness can swap them by configuration.
 
+pub mod deviation;
+pub mod field;
 pub mod paper;
 pub mod raw;
+pub mod wls;
 
 /// One magnetometer sample, tilt-compensated and with its context, as a
 /// compensator sees it. Angles in radians, NED / body FRD.
@@ -22,6 +25,12 @@ pub struct CompInput {
     pub field_body_mgauss: [f64; 3],
     /// Battery current where the autopilot reports it.
     pub current_a: Option<f64>,
+    /// Declination added to the magnetic heading to make `raw_heading_rad`.
+    pub declination_rad: f64,
+    /// The Earth's field where the vehicle is (WMM, north/east/down, mG), its
+    /// horizontal part turned to `declination_rad` when that is configured;
+    /// `None` without a position. Models of the field itself need it.
+    pub earth_field_ned_mgauss: Option<[f64; 3]>,
 }
 
 /// A heading with its uncertainty.
@@ -53,6 +62,12 @@ pub trait Compensator: Send {
     /// Learns from one sample and its reference heading (ATTITUDE.yaw while
     /// GPS is healthy).
     fn train(&mut self, x: &CompInput, reference_rad: f64) -> TrainOutcome;
+
+    /// What a model of the field has learned about the magnetometer; `None`
+    /// for models of the heading alone.
+    fn calibration(&self) -> Option<field::Calibration> {
+        None
+    }
 }
 
 /// The model the configuration chooses, untrained.
@@ -60,5 +75,9 @@ pub fn build(cfg: &crate::config::CompensatorConfig) -> Box<dyn Compensator> {
     match cfg.model {
         crate::config::ModelKind::Raw => Box::new(raw::RawModel::default()),
         crate::config::ModelKind::Paper => Box::new(paper::PaperNet::new(&cfg.paper)),
+        crate::config::ModelKind::Deviation5 => {
+            Box::new(deviation::DeviationCurve::new(&cfg.deviation5))
+        }
+        crate::config::ModelKind::Field => Box::new(field::FieldModel::new(&cfg.field)),
     }
 }
