@@ -76,6 +76,22 @@ pub enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Replays each log with each model and prints a table of outage errors.
+    Evaluate {
+        #[arg(required = true)]
+        logs: Vec<PathBuf>,
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Comma-separated models (default: all).
+        #[arg(long)]
+        models: Option<String>,
+        /// Share of the log masked as an outage where the log has none.
+        #[arg(long, default_value_t = 0.3, value_parser = parse_share)]
+        mask_tail: f64,
+        /// Every row as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Copies a log applying m' = S·m + h to every magnetometer vector.
     Distort {
         input: PathBuf,
@@ -88,6 +104,13 @@ pub enum Command {
         #[arg(long, default_value = "1,0,0;0,1,0;0,0,1", allow_hyphen_values = true)]
         soft: String,
     },
+}
+
+fn parse_share(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v > 0.0 && v < 1.0 => Ok(v),
+        _ => Err(format!("{s:?}: must be a share between 0 and 1, e.g. 0.3")),
+    }
 }
 
 fn load_config(path: Option<&Path>) -> anyhow::Result<Config> {
@@ -324,6 +347,28 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         } => {
             let s = simulate(scenario, seconds, seed, outages, &out)?;
             println!("{}: {}", out.display(), serde_json::to_string(&s)?);
+            Ok(())
+        }
+        Command::Evaluate {
+            logs,
+            config,
+            models,
+            mask_tail,
+            json,
+        } => {
+            let cfg = load_config(config.as_deref())?;
+            let models = match models {
+                Some(m) => {
+                    crate::evaluate::parse_models(&m).map_err(|e| anyhow!("--models {e}"))?
+                }
+                None => crate::config::ModelKind::ALL.to_vec(),
+            };
+            let rows = crate::evaluate::evaluate(&cfg, &logs, &models, mask_tail)?;
+            if let Some(p) = json {
+                let text = serde_json::to_string_pretty(&rows)?;
+                std::fs::write(&p, text + "\n").with_context(|| p.display().to_string())?;
+            }
+            print!("{}", crate::evaluate::table(&rows));
             Ok(())
         }
         Command::Distort {

@@ -119,6 +119,26 @@ pub enum ModelKind {
     Field,
 }
 
+impl ModelKind {
+    /// Every model, for listings and `evaluate`'s default.
+    pub const ALL: &'static [ModelKind] = &[
+        ModelKind::Raw,
+        ModelKind::Paper,
+        ModelKind::Deviation5,
+        ModelKind::Field,
+    ];
+
+    /// The name used in config files and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelKind::Raw => "raw",
+            ModelKind::Paper => "paper",
+            ModelKind::Deviation5 => "deviation5",
+            ModelKind::Field => "field",
+        }
+    }
+}
+
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct CompensatorConfig {

@@ -23,6 +23,7 @@
 //! - [`live`]: the live bridge (`magbridge run`): the core on a MAVLink link with tokio,
 //!   heartbeats, stream requests, source-set switching, link faults
 //!   ([`live::citizen`]: those duties sans-I/O; [`live::standin`]: a stand-in autopilot over UDP).
+//! - [`evaluate`]: every log with every model, in one table.
 //! - [`replay`]: a tlog through the core, scored against truth; [`report`] and [`plot`] show it.
 //! - [`sim`]: the simulator that writes ArduPilot-like telemetry logs with SIMSTATE truth.
 //! - [`config`], [`config_error`]: the TOML configuration and its checks.
@@ -37,6 +38,7 @@ pub mod compensator;
 pub mod config;
 pub mod config_error;
 pub mod distort;
+pub mod evaluate;
 pub mod gps;
 pub mod heading;
 pub mod live;

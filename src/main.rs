@@ -6,7 +6,10 @@ use tracing_subscriber::EnvFilter;
 
 fn main() -> ExitCode {
     let cli = magbridge::cli::Cli::parse();
+    // evaluate replays many logs at once: their per-outage warnings would drown the table.
+    let quiet = matches!(cli.command, magbridge::cli::Command::Evaluate { .. });
     let default = match cli.verbose {
+        0 if quiet => "error",
         0 => "warn",
         1 => "info",
         _ => "debug",

@@ -373,3 +373,31 @@ fn the_papers_wavelet_denoising_runs_causally_in_replay() {
     assert!(comp.rms.unwrap() <= 1.0, "{comp:?}");
     assert_eq!(r.sent["VISION_POSITION_ESTIMATE"], 1200);
 }
+
+#[test]
+fn evaluate_tables_every_model_and_masks_the_tail_where_there_is_no_outage() {
+    let d = tempfile::tempdir().unwrap();
+    let json = d.path().join("e.json");
+    let o = Command::new(env!("CARGO_BIN_EXE_magbridge"))
+        .arg("evaluate")
+        .arg(log("car-loop_seed1.tlog"))
+        .arg(log("car-loop_seed2_gpsloss.tlog"))
+        .args(["--models", "raw,paper", "--mask-tail", "0.2", "--json"])
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        table.contains("| car-loop_seed1.tlog | paper | 480–600* |"),
+        "{table}"
+    );
+    let rows: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 4);
+    // The log with a GPS loss of its own is scored on it, not on a mask.
+    assert_eq!(rows[2]["masked_tail"], false);
+    assert!((rows[2]["outages"][0][0].as_f64().unwrap() - 360.0).abs() < 0.5);
+    let rms = |i: usize| rows[i]["outage_rms"].as_f64().unwrap();
+    assert!(rms(1) < 1.0 && rms(0) > 5.0, "{} {}", rms(0), rms(1));
+}
