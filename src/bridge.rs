@@ -18,7 +18,8 @@ use crate::config::{Config, SendPolicy};
 use crate::gps::{GpsFail, GpsHealth, GpsState};
 use crate::heading::{self, EarthField};
 use crate::readiness::{NotReady, Readiness};
-use crate::telemetry::{self, BootClock, MagSample, Telemetry};
+use crate::state::{BridgeState, StateError, FORMAT_VERSION};
+use crate::telemetry::{self, BootClock, CompassId, MagSample, Telemetry};
 use crate::wavelet::WaveletDenoiser;
 
 /// A message for the autopilot.
@@ -188,6 +189,12 @@ pub struct Bridge {
     recv_us: u64,
     forced_outages: Vec<(f64, f64)>,
     counters: Counters,
+    /// The compass whose samples the model is trained on.
+    compass_in_use: Option<CompassId>,
+    /// A restored state's vehicle and compass, until the first heartbeat and
+    /// magnetometer sample confirm them (or, differing, make it start fresh).
+    expect_system_id: Option<u8>,
+    expect_compass: Option<CompassId>,
 }
 
 impl Bridge {
@@ -232,7 +239,77 @@ impl Bridge {
             recv_us: 0,
             forced_outages: Vec::new(),
             counters: Counters::default(),
+            compass_in_use: None,
+            expect_system_id: None,
+            expect_compass: None,
         }
+    }
+
+    /// What the bridge learned and needs to produce a heading without GPS.
+    pub fn snapshot(&self) -> BridgeState {
+        BridgeState {
+            version: FORMAT_VERSION,
+            saved_unix_s: self.recv_us as f64 * 1e-6,
+            system_id: self.autopilot.map(|a| a.0).or(self.expect_system_id),
+            compass: self.compass_in_use.or(self.expect_compass),
+            model: self.model.save(),
+            readiness: self.readiness.clone(),
+            position: self.position,
+            earth: self.earth,
+            reset_counter: self.reset_counter,
+        }
+    }
+
+    /// A bridge that goes on from a saved state: a ready model sends heading
+    /// as soon as a magnetometer sample arrives while GPS is not healthy. The
+    /// state is for one vehicle and one compass; it is dropped (the bridge
+    /// starts fresh, with a log line) when the autopilot's heartbeat or the
+    /// first magnetometer sample shows another.
+    ///
+    /// # Errors
+    /// Another format version, or a model that does not fit `cfg`.
+    pub fn restore(cfg: &Config, st: BridgeState) -> Result<Bridge, StateError> {
+        if st.version != FORMAT_VERSION {
+            return Err(StateError::WrongVersion(st.version));
+        }
+        let model = compensator::restore(&cfg.compensator, st.model)?;
+        let mut b = Bridge::new(cfg);
+        b.model = model;
+        b.readiness = st.readiness.reconfigured(&cfg.readiness);
+        b.position = st
+            .position
+            .filter(|&(lat, lon, alt)| lat.abs() <= 90.0 && lon.abs() <= 180.0 && alt.is_finite());
+        b.earth = st
+            .earth
+            .filter(|e| e.0.declination_rad.is_finite() && e.1.is_finite() && e.2.is_finite());
+        b.reset_counter = st.reset_counter;
+        b.expect_system_id = st.system_id;
+        b.expect_compass = st.compass;
+        b.check_vehicle();
+        Ok(b)
+    }
+
+    /// Drops a restored state trained on another autopilot.
+    fn check_vehicle(&mut self) {
+        let (Some(want), Some((have, _))) = (self.expect_system_id, self.autopilot) else {
+            return;
+        };
+        self.expect_system_id = None;
+        if want != have {
+            self.forget(&format!(
+                "saved state is for system id {want}, the autopilot is {have}"
+            ));
+        }
+    }
+
+    /// Starts fresh: the model, readiness and the place it was learned at.
+    fn forget(&mut self, why: &str) {
+        tracing::warn!("{why}: starting fresh");
+        self.reset_model();
+        self.position = None;
+        self.earth = None;
+        self.expect_system_id = None;
+        self.expect_compass = None;
     }
 
     const MAX_PENDING: usize = 64;
@@ -312,6 +389,7 @@ impl Bridge {
             {
                 self.autopilot = Some((hb.system_id, hb.component_id));
                 self.px4 = hb.is_px4;
+                self.check_vehicle();
             }
         }
         match self.autopilot {
@@ -423,6 +501,17 @@ impl Bridge {
             self.raw_imu_seen,
         ) {
             return;
+        }
+        if self.compass_in_use != Some(m.compass) {
+            if let Some(want) = self.expect_compass.take() {
+                if want != m.compass {
+                    self.forget(&format!(
+                        "saved state is for compass {want:?}, this one is {:?}",
+                        m.compass
+                    ));
+                }
+            }
+            self.compass_in_use = Some(m.compass);
         }
         self.counters.mag_samples += 1;
         let t_s = match m.boot_s {

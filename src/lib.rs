@@ -17,6 +17,8 @@
 //! - [`wavelet`]: causal sliding-window Daubechies wavelet denoiser, one per field axis.
 //! - [`readiness`]: when a model has earned the right to send heading.
 //! - [`bridge`]: the sans-I/O core: message in, messages to send out.
+//! - [`state`]: the saved state (model, readiness, position, declination, vehicle and compass)
+//!   and its atomic file in `state.dir`.
 //! - [`live`]: the live bridge (`magbridge run`): the core on a MAVLink link with tokio,
 //!   heartbeats, stream requests, source-set switching, link faults
 //!   ([`live::citizen`]: those duties sans-I/O; [`live::standin`]: a stand-in autopilot over UDP).
@@ -43,6 +45,7 @@ pub mod replay;
 pub mod report;
 pub mod rng;
 pub mod sim;
+pub mod state;
 pub mod telemetry;
 pub mod tlog;
 pub mod wavelet;

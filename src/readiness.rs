@@ -10,7 +10,7 @@ use crate::config::ReadinessConfig;
 
 pub const SECTORS: usize = 12;
 
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Readiness {
     cfg: ReadinessConfig,
     samples: u64,
@@ -96,6 +96,20 @@ impl Readiness {
     }
 
     pub const HOLD_FACTOR: f64 = 1.5;
+
+    /// A saved readiness under the current thresholds: the window trimmed to
+    /// `cfg.window`, non-finite innovations dropped and the running sum
+    /// recomputed (a file is input), `earned` re-judged.
+    pub fn reconfigured(mut self, cfg: &ReadinessConfig) -> Self {
+        self.cfg = cfg.clone();
+        self.recent.retain(|v| v.is_finite());
+        while self.recent.len() > cfg.window as usize {
+            self.recent.pop_front();
+        }
+        self.sum_sq = self.recent.iter().map(|v| v * v).sum();
+        self.earned = self.verdict().is_ok();
+        self
+    }
 
     /// `Ok` when ready, else the first reason it is not.
     pub fn verdict(&self) -> Result<(), NotReady> {

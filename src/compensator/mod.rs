@@ -53,6 +53,67 @@ pub trait Compensator: Send {
     /// Learns from one sample and its reference heading (ATTITUDE.yaw while
     /// GPS is healthy).
     fn train(&mut self, x: &CompInput, reference_rad: f64) -> TrainOutcome;
+
+    /// Everything the model learned, for the saved state.
+    fn save(&self) -> ModelState;
+}
+
+/// A saved model, tagged by the model's name so that a model added later is
+/// one more variant and a file names what it holds.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "model", content = "state", rename_all = "snake_case")]
+pub enum ModelState {
+    Raw(raw::RawModel),
+    /// Checked on the way in by `PaperNet`'s validating `TryFrom`.
+    Paper(paper::PaperNet),
+}
+
+/// A saved model that does not fit the configuration.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum RestoreError {
+    #[error("the saved model is {saved:?}, the configuration asks for {configured:?}")]
+    OtherModel {
+        saved: &'static str,
+        configured: &'static str,
+    },
+    #[error("the saved {0} model is not valid")]
+    Invalid(&'static str),
+    #[error("the saved {0} model was trained with other settings ([compensator.{0}] changed)")]
+    OtherSettings(&'static str),
+}
+
+impl ModelState {
+    pub fn name(&self) -> &'static str {
+        match self {
+            ModelState::Raw(_) => "raw",
+            ModelState::Paper(_) => "paper",
+        }
+    }
+}
+
+/// The saved model as the configuration's model, learned state kept.
+///
+/// # Errors
+/// The saved model is another kind, or was built with other settings.
+pub fn restore(
+    cfg: &crate::config::CompensatorConfig,
+    saved: ModelState,
+) -> Result<Box<dyn Compensator>, RestoreError> {
+    use crate::config::ModelKind;
+    match (cfg.model, saved) {
+        (ModelKind::Raw, ModelState::Raw(m)) if m.is_valid() => Ok(Box::new(m)),
+        (ModelKind::Raw, ModelState::Raw(_)) => Err(RestoreError::Invalid("raw")),
+        (ModelKind::Paper, ModelState::Paper(m)) if m.config() == &cfg.paper => Ok(Box::new(m)),
+        (ModelKind::Paper, ModelState::Paper(_)) => Err(RestoreError::OtherSettings("paper")),
+        (kind, saved) => Err(RestoreError::OtherModel {
+            saved: saved.name(),
+            configured: build(&crate::config::CompensatorConfig {
+                model: kind,
+                ..cfg.clone()
+            })
+            .name(),
+        }),
+    }
 }
 
 /// The model the configuration chooses, untrained.

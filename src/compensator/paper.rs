@@ -130,7 +130,7 @@
 use serde::{Deserialize, Serialize};
 use std::f64::consts::{PI, TAU};
 
-use super::{CompInput, Compensator, Estimate, TrainOutcome};
+use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome};
 use crate::angle;
 use crate::config_error::ConfigError;
 use crate::rng::SplitMix64;
@@ -487,8 +487,9 @@ impl TryFrom<PaperNetState> for PaperNet {
         if st.coverage.len() != st.cfg.buffer_sectors {
             return bad("coverage: wrong sector count");
         }
-        if !(st.innovation_var.is_finite() && st.innovation_var >= 0.0) {
-            return bad("innovation variance: negative or not finite");
+        // `R̂` may dip below 0 early on (see the field's docs): only finite is required.
+        if !st.innovation_var.is_finite() {
+            return bad("innovation variance: not finite");
         }
         let unit = |v: &[f64; 2]| v.iter().all(|x| x.is_finite()) && v[0].hypot(v[1]) <= 1.0 + 1e-9;
         if st.fallback_error.len() != st.cfg.buffer_sectors || !st.fallback_error.iter().all(unit) {
@@ -982,6 +983,10 @@ impl PaperNet {
 impl Compensator for PaperNet {
     fn name(&self) -> &'static str {
         "paper"
+    }
+
+    fn save(&self) -> ModelState {
+        ModelState::Paper(self.clone())
     }
 
     /// The wrapped net output; a non-finite raw heading gives a NaN heading

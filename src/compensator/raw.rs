@@ -1,11 +1,11 @@
 //! The raw heading, uncompensated: the baseline every model must beat.
 
-use super::{CompInput, Compensator, Estimate, TrainOutcome};
+use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome};
 use crate::angle;
 
 /// Passes the raw heading through; its variance is the running mean square of
 /// the errors it made against the reference.
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RawModel {
     mean_sq_rad2: f64,
     samples: u64,
@@ -21,6 +21,13 @@ impl Default for RawModel {
     }
 }
 
+impl RawModel {
+    /// A saved model can be trusted: a finite, non-negative variance.
+    pub fn is_valid(&self) -> bool {
+        self.mean_sq_rad2.is_finite() && self.mean_sq_rad2 >= 0.0
+    }
+}
+
 impl Compensator for RawModel {
     fn name(&self) -> &'static str {
         "raw"
@@ -31,6 +38,10 @@ impl Compensator for RawModel {
             heading_rad: angle::wrap_pi(x.raw_heading_rad),
             variance_rad2: self.mean_sq_rad2,
         }
+    }
+
+    fn save(&self) -> ModelState {
+        ModelState::Raw(self.clone())
     }
 
     fn train(&mut self, x: &CompInput, reference_rad: f64) -> TrainOutcome {

@@ -1,0 +1,311 @@
+//! The saved state: everything the bridge learned and everything it needs to
+//! produce a heading without GPS, as one JSON file in `state.dir`.
+//!
+//! [`BridgeState`] is the snapshot ([`crate::bridge::Bridge::snapshot`] makes
+//! one, [`crate::bridge::Bridge::restore`] takes one back). [`StateStore`]
+//! keeps it on disk: saved atomically (a temporary file in the same
+//! directory, fsync, rename, fsync of the directory), so a crash at any
+//! moment leaves the old file or the new one; a file that is corrupt or of
+//! another format version is renamed aside, kept, and the bridge starts fresh.
+
+use std::fs::File;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::compensator::ModelState;
+use crate::heading::EarthField;
+use crate::readiness::Readiness;
+use crate::telemetry::CompassId;
+
+/// The format version written; a file with another is set aside.
+pub const FORMAT_VERSION: u32 = 1;
+/// The file's name inside `state.dir`.
+pub const STATE_FILE: &str = "state.json";
+
+/// One snapshot of what the bridge learned.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BridgeState {
+    pub version: u32,
+    /// When it was taken, UNIX seconds of the last message (for a person).
+    pub saved_unix_s: f64,
+    /// The autopilot the model was trained on: another one starts fresh.
+    pub system_id: Option<u8>,
+    /// The compass the model was trained on: another one starts fresh.
+    pub compass: Option<CompassId>,
+    /// The model: weights, covariance, normalisation, buffers, its own counters.
+    pub model: ModelState,
+    pub readiness: Readiness,
+    /// The last GPS position (lat °, lon °, alt m): the magnetic model's place
+    /// when the bridge starts without GPS.
+    pub position: Option<(f64, f64, f64)>,
+    /// The World Magnetic Model's field there (declination), with the place
+    /// and UNIX time it was computed for.
+    pub earth: Option<(EarthField, f64, f64, f64)>,
+    /// The VISION_POSITION_ESTIMATE reset counter, so it never repeats.
+    pub reset_counter: u8,
+}
+
+/// Why a saved state could not be read, written or used.
+#[derive(Debug, thiserror::Error)]
+pub enum StateError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: corrupt: {message}")]
+    Corrupt { path: PathBuf, message: String },
+    #[error("{path}: format version {found}, this build reads {FORMAT_VERSION}")]
+    Version { path: PathBuf, found: u32 },
+    #[error("state does not fit the configuration: {0}")]
+    Incompatible(#[from] crate::compensator::RestoreError),
+    #[error("state of format version {0}, this build reads {FORMAT_VERSION}")]
+    WrongVersion(u32),
+}
+
+impl StateError {
+    /// The suffix a file set aside for this reason gets.
+    fn aside_tag(&self) -> &'static str {
+        match self {
+            StateError::Corrupt { .. } => "corrupt",
+            _ => "incompatible",
+        }
+    }
+}
+
+/// Writes the bytes of a file; behind a trait so a test can make it fail
+/// half-way.
+pub trait FileWriter {
+    /// # Errors
+    /// The write failed.
+    fn write_file(&mut self, file: &mut File, bytes: &[u8]) -> std::io::Result<()>;
+}
+
+/// The real thing: all the bytes, then fsync.
+pub struct SyncWriter;
+
+impl FileWriter for SyncWriter {
+    fn write_file(&mut self, file: &mut File, bytes: &[u8]) -> std::io::Result<()> {
+        file.write_all(bytes)?;
+        file.sync_all()
+    }
+}
+
+/// Writes `bytes` to `path` atomically: a temporary file in the same
+/// directory, written and fsynced, renamed over `path`, then the directory
+/// fsynced so the rename itself survives a power cut. On any error the
+/// temporary file is removed and `path` is untouched.
+///
+/// # Errors
+/// Any step fails.
+pub fn write_atomic(path: &Path, bytes: &[u8], writer: &mut dyn FileWriter) -> std::io::Result<()> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(format!(".tmp-{}", std::process::id()));
+    let tmp = PathBuf::from(tmp);
+    let r = File::create(&tmp)
+        .and_then(|mut f| writer.write_file(&mut f, bytes))
+        .and_then(|()| std::fs::rename(&tmp, path));
+    if let Err(e) = r {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
+    #[cfg(unix)]
+    if let Some(dir) = path.parent() {
+        let dir = if dir.as_os_str().is_empty() {
+            Path::new(".")
+        } else {
+            dir
+        };
+        File::open(dir)?.sync_all()?;
+    }
+    Ok(())
+}
+
+/// Only the version, read first so that a file of another version is told
+/// apart from a corrupt one.
+#[derive(Deserialize)]
+struct VersionOnly {
+    version: u32,
+}
+
+/// Parses a state file's text.
+///
+/// # Errors
+/// Not JSON of a [`BridgeState`] (`Corrupt`), or another format version.
+pub fn parse(path: &Path, text: &str) -> Result<BridgeState, StateError> {
+    let corrupt = |e: serde_json::Error| StateError::Corrupt {
+        path: path.to_owned(),
+        message: e.to_string(),
+    };
+    let v: VersionOnly = serde_json::from_str(text).map_err(corrupt)?;
+    if v.version != FORMAT_VERSION {
+        return Err(StateError::Version {
+            path: path.to_owned(),
+            found: v.version,
+        });
+    }
+    serde_json::from_str(text).map_err(corrupt)
+}
+
+/// The state file in a directory.
+#[derive(Debug, Clone)]
+pub struct StateStore {
+    dir: PathBuf,
+}
+
+impl StateStore {
+    /// The store in `dir`, created if missing.
+    ///
+    /// # Errors
+    /// The directory cannot be created.
+    pub fn open(dir: &Path) -> Result<Self, StateError> {
+        std::fs::create_dir_all(dir).map_err(|source| StateError::Io {
+            path: dir.to_owned(),
+            source,
+        })?;
+        Ok(StateStore {
+            dir: dir.to_owned(),
+        })
+    }
+
+    pub fn path(&self) -> PathBuf {
+        self.dir.join(STATE_FILE)
+    }
+
+    /// Reads the saved state: `Ok(None)` when there is none.
+    ///
+    /// # Errors
+    /// The file cannot be read, is corrupt or of another version.
+    pub fn load(&self) -> Result<Option<BridgeState>, StateError> {
+        let path = self.path();
+        let text = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) if e.kind() == std::io::ErrorKind::InvalidData => {
+                return Err(StateError::Corrupt {
+                    path,
+                    message: e.to_string(),
+                })
+            }
+            Err(source) => return Err(StateError::Io { path, source }),
+        };
+        parse(&path, &text).map(Some)
+    }
+
+    /// Renames the state file aside (`state.json.corrupt-<unix s>`), kept for
+    /// a person to look at, and returns the new name.
+    ///
+    /// # Errors
+    /// The rename fails.
+    pub fn set_aside(&self, why: &StateError) -> Result<PathBuf, StateError> {
+        let t = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0);
+        let to = self
+            .dir
+            .join(format!("{STATE_FILE}.{}-{t}", why.aside_tag()));
+        let from = self.path();
+        std::fs::rename(&from, &to).map_err(|source| StateError::Io { path: from, source })?;
+        Ok(to)
+    }
+
+    /// Saves `state` atomically.
+    ///
+    /// # Errors
+    /// Serialising or any step of the write fails; the old file is then intact.
+    pub fn save(&self, state: &BridgeState) -> Result<(), StateError> {
+        self.save_with(state, &mut SyncWriter)
+    }
+
+    /// [`StateStore::save`] with the given writer (tests inject failures).
+    ///
+    /// # Errors
+    /// As [`StateStore::save`].
+    pub fn save_with(
+        &self,
+        state: &BridgeState,
+        writer: &mut dyn FileWriter,
+    ) -> Result<(), StateError> {
+        let path = self.path();
+        let mut bytes = serde_json::to_vec(state).map_err(|e| StateError::Corrupt {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        bytes.push(b'\n');
+        write_atomic(&path, &bytes, writer).map_err(|source| StateError::Io { path, source })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::compensator::raw::RawModel;
+    use crate::config::ReadinessConfig;
+
+    fn state() -> BridgeState {
+        BridgeState {
+            version: FORMAT_VERSION,
+            saved_unix_s: 1.7e9,
+            system_id: Some(1),
+            compass: Some(CompassId::RawImu),
+            model: ModelState::Raw(RawModel::default()),
+            readiness: Readiness::new(&ReadinessConfig::default()),
+            position: Some((47.1, 8.2, 400.0)),
+            earth: None,
+            reset_counter: 3,
+        }
+    }
+
+    /// Writes half the bytes, then fails: a disk that filled up.
+    struct HalfThenFail;
+    impl FileWriter for HalfThenFail {
+        fn write_file(&mut self, file: &mut File, bytes: &[u8]) -> std::io::Result<()> {
+            file.write_all(&bytes[..bytes.len() / 2])?;
+            Err(std::io::Error::other("disk full"))
+        }
+    }
+
+    #[test]
+    fn given_a_good_file_when_a_save_fails_half_way_then_the_good_file_stays() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = StateStore::open(dir.path()).unwrap();
+        store.save(&state()).unwrap();
+        let mut newer = state();
+        newer.reset_counter = 9;
+        let e = store.save_with(&newer, &mut HalfThenFail).unwrap_err();
+        assert!(e.to_string().contains("disk full"), "{e}");
+        assert_eq!(store.load().unwrap(), Some(state()));
+        let names: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names, vec![STATE_FILE], "no temporary file left");
+        store.save(&newer).unwrap();
+        assert_eq!(store.load().unwrap(), Some(newer));
+    }
+
+    #[test]
+    fn corrupt_and_other_versions_are_told_apart_and_set_aside() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = StateStore::open(dir.path()).unwrap();
+        assert!(store.load().unwrap().is_none());
+        std::fs::write(store.path(), "{\"version\": 1, \"model\": ").unwrap();
+        let e = store.load().unwrap_err();
+        assert!(matches!(e, StateError::Corrupt { .. }), "{e}");
+        let aside = store.set_aside(&e).unwrap();
+        assert!(aside.to_string_lossy().contains("state.json.corrupt-"));
+        assert!(aside.exists() && !store.path().exists());
+        std::fs::write(store.path(), "{\"version\": 99}").unwrap();
+        let e = store.load().unwrap_err();
+        assert!(matches!(e, StateError::Version { found: 99, .. }), "{e}");
+        std::fs::write(store.path(), [0xff, 0xfe, 0x00]).unwrap();
+        assert!(matches!(
+            store.load().unwrap_err(),
+            StateError::Corrupt { .. }
+        ));
+    }
+}
