@@ -25,6 +25,7 @@ use tokio::time::Instant;
 use crate::bridge::{Bridge, Event, Observer, Outgoing};
 use crate::config::Config;
 use crate::gps::GpsState;
+use crate::state::{StateError, StateStore};
 use citizen::{RateMonitor, SourceSwitch, StreamRequests};
 
 /// What `run` could not start with.
@@ -36,6 +37,8 @@ pub enum LiveError {
     Connect { url: String, source: std::io::Error },
     #[error("the link task stopped unexpectedly")]
     LinkTask,
+    #[error("state.dir {0}")]
+    State(#[from] StateError),
 }
 
 /// What a run did, for the demo and the tests.
@@ -48,6 +51,10 @@ pub struct RunSummary {
     pub training_samples: u64,
     pub ready: bool,
     pub innovation_rms_deg: Option<f64>,
+    /// The bridge went on from a saved state.
+    pub restored: bool,
+    /// States saved to `state.dir` (periodic and at shutdown).
+    pub saves: u64,
 }
 
 /// What happened on the link.
@@ -165,9 +172,14 @@ pub struct LiveCore {
 
 impl LiveCore {
     pub fn new(cfg: &Config) -> Self {
+        Self::with_bridge(cfg, Bridge::new(cfg))
+    }
+
+    /// Around a bridge that may come from a saved state.
+    pub fn with_bridge(cfg: &Config, bridge: Bridge) -> Self {
         LiveCore {
             cfg: cfg.clone(),
-            bridge: Bridge::new(cfg),
+            bridge,
             out: Vec::new(),
             link_state: LinkState::Waiting,
             last_heard_s: 0.0,
@@ -355,7 +367,105 @@ impl LiveCore {
             source_sets: self.source.history.clone(),
             ready: self.bridge.readiness().is_ok(),
             innovation_rms_deg: self.bridge.innovation_rms_deg(),
+            restored: false,
+            saves: 0,
         }
+    }
+}
+
+/// The bridge to start with: the saved one when `store` has a usable state,
+/// else a fresh one. A state that is corrupt, of another version or does not
+/// fit the configuration is renamed aside (kept) with one log line.
+pub fn load_bridge(cfg: &Config, store: Option<&StateStore>) -> (Bridge, bool) {
+    let Some(store) = store else {
+        return (Bridge::new(cfg), false);
+    };
+    let path = store.path();
+    let why = match store.load() {
+        Ok(None) => {
+            tracing::info!("{}: no saved state: starting fresh", path.display());
+            return (Bridge::new(cfg), false);
+        }
+        Ok(Some(st)) => match Bridge::restore(cfg, st) {
+            Ok(b) => {
+                tracing::info!(
+                    "{}: state restored ({} model, {})",
+                    path.display(),
+                    b.model_name(),
+                    match b.readiness() {
+                        Ok(()) => "ready".to_string(),
+                        Err(why) => format!("not ready: {why}"),
+                    }
+                );
+                return (b, true);
+            }
+            Err(e) => e,
+        },
+        Err(e @ StateError::Io { .. }) => {
+            // Unreadable (permissions): not ours to move; the next save tells.
+            tracing::warn!("{e}: starting fresh");
+            return (Bridge::new(cfg), false);
+        }
+        Err(e) => e,
+    };
+    match store.set_aside(&why) {
+        Ok(to) => tracing::warn!(
+            "{}: {why}: set aside as {}, starting fresh",
+            path.display(),
+            to.display()
+        ),
+        Err(e) => tracing::warn!(
+            "{}: {why}: starting fresh (cannot set it aside: {e})",
+            path.display()
+        ),
+    }
+    (Bridge::new(cfg), false)
+}
+
+/// Saves in the background so a slow disk (an SD card's fsync) never delays
+/// a heading; one save at a time.
+struct Saver {
+    store: StateStore,
+    pending: Option<JoinHandle<Result<(), StateError>>>,
+    saves: u64,
+}
+
+impl Saver {
+    async fn finish_pending(&mut self) {
+        if let Some(h) = self.pending.take() {
+            self.count(h.await.unwrap_or_else(|e| {
+                Err(StateError::Io {
+                    path: self.store.path(),
+                    source: std::io::Error::other(e),
+                })
+            }));
+        }
+    }
+
+    fn count(&mut self, r: Result<(), StateError>) {
+        match r {
+            Ok(()) => self.saves += 1,
+            Err(e) => tracing::warn!("cannot save the state: {e}"),
+        }
+    }
+
+    async fn periodic(&mut self, st: crate::state::BridgeState) {
+        if self.pending.as_ref().is_some_and(|h| !h.is_finished()) {
+            tracing::debug!("previous save still running: skipping this one");
+            return;
+        }
+        self.finish_pending().await;
+        let store = self.store.clone();
+        self.pending = Some(tokio::task::spawn_blocking(move || store.save(&st)));
+    }
+
+    async fn last(&mut self, st: crate::state::BridgeState) {
+        self.finish_pending().await;
+        let r = self.store.save(&st);
+        if r.is_ok() {
+            tracing::info!("{}: state saved", self.store.path().display());
+        }
+        self.count(r);
     }
 }
 
@@ -532,7 +642,22 @@ pub async fn run(
         out_rx,
     )));
 
-    let mut core = LiveCore::new(&cfg);
+    let mut saver = match &cfg.state.dir {
+        Some(d) => Some(Saver {
+            store: StateStore::open(d)?,
+            pending: None,
+            saves: 0,
+        }),
+        None => {
+            tracing::info!("state.dir not set: what is learned is not kept across runs");
+            None
+        }
+    };
+    let (bridge, restored) = load_bridge(&cfg, saver.as_ref().map(|s| &s.store));
+    let mut core = LiveCore::with_bridge(&cfg, bridge);
+    let save_every = Duration::from_secs_f64(cfg.state.save_every_s);
+    let mut save = tokio::time::interval_at(Instant::now() + save_every, save_every);
+    save.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut heartbeat = tokio::time::interval(Duration::from_secs(1));
     heartbeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut tick = tokio::time::interval(TICK);
@@ -557,6 +682,11 @@ pub async fn run(
             _ = heartbeat.tick() => core.heartbeat(),
             _ = tick.tick() => core.on_tick(clock.wall_s()),
             _ = status.tick() => report_status(&core, &cfg),
+            _ = save.tick(), if saver.is_some() => {
+                if let Some(s) = saver.as_mut() {
+                    s.periodic(core.bridge.snapshot()).await;
+                }
+            }
         }
         for o in core.out.drain(..) {
             match out_tx.try_send(o) {
@@ -568,8 +698,14 @@ pub async fn run(
         }
     }
     tracing::info!("shutting down");
+    let mut summary = core.summary();
+    summary.restored = restored;
+    if let Some(s) = saver.as_mut() {
+        s.last(core.bridge.snapshot()).await;
+        summary.saves = s.saves;
+    }
     report_status(&core, &cfg);
-    Ok(core.summary())
+    Ok(summary)
 }
 
 fn report_status(core: &LiveCore, cfg: &Config) {
