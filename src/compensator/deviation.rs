@@ -23,7 +23,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::wls::{Wls, N};
-use super::{CompInput, Compensator, Estimate, TrainOutcome};
+use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome};
 use crate::angle;
 use crate::config_error::ConfigError;
 
@@ -139,6 +139,16 @@ impl DeviationCurve {
         self.stats
     }
 
+    /// The settings the curve was built with.
+    pub fn config(&self) -> &DeviationConfig {
+        &self.cfg
+    }
+
+    /// A restored state that can be trained and predicted from.
+    pub fn is_valid(&self) -> bool {
+        self.fit.is_valid(1) && self.noise_var.is_finite() && self.noise_var >= 0.0
+    }
+
     /// `[A, B, C, D, E]`, radians.
     pub fn coefficients(&self) -> [f64; N] {
         self.fit.theta().first().copied().unwrap_or([0.0; N])
@@ -220,6 +230,10 @@ impl Compensator for DeviationCurve {
             innovation_rad: nu,
             accepted: true,
         }
+    }
+
+    fn save(&self) -> ModelState {
+        ModelState::Deviation5(self.clone())
     }
 }
 

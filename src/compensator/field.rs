@@ -50,7 +50,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::wls::{Wls, N};
-use super::{CompInput, Compensator, Estimate, TrainOutcome};
+use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome};
 use crate::angle;
 use crate::config_error::ConfigError;
 use crate::heading;
@@ -225,6 +225,20 @@ impl FieldModel {
         self.stats
     }
 
+    /// The settings the model was built with.
+    pub fn config(&self) -> &FieldConfig {
+        &self.cfg
+    }
+
+    /// A restored state that can be trained and predicted from: a fit of
+    /// the right shape and finite variances (`heading_var` is a running
+    /// estimate that may dip below zero; `predict` floors it).
+    pub fn is_valid(&self) -> bool {
+        self.fit.is_valid(3)
+            && self.noise_var.iter().all(|v| v.is_finite() && *v >= 0.0)
+            && self.heading_var.is_finite()
+    }
+
     /// `S`, `h`, `c` from the fitted inverse map; `None` while `A` is singular.
     pub fn learned(&self) -> Option<Calibration> {
         let t = self.fit.theta();
@@ -387,6 +401,10 @@ impl Compensator for FieldModel {
 
     fn calibration(&self) -> Option<Calibration> {
         self.learned()
+    }
+
+    fn save(&self) -> ModelState {
+        ModelState::Field(self.clone())
     }
 }
 

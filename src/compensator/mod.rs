@@ -68,6 +68,85 @@ pub trait Compensator: Send {
     fn calibration(&self) -> Option<field::Calibration> {
         None
     }
+
+    /// Everything the model learned, for the saved state.
+    fn save(&self) -> ModelState;
+}
+
+/// A saved model, tagged by the model's name so that a model added later is
+/// one more variant and a file names what it holds.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "model", content = "state", rename_all = "snake_case")]
+pub enum ModelState {
+    Raw(raw::RawModel),
+    /// Checked on the way in by `PaperNet`'s validating `TryFrom`.
+    Paper(paper::PaperNet),
+    Deviation5(deviation::DeviationCurve),
+    Field(field::FieldModel),
+}
+
+/// A saved model that does not fit the configuration.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum RestoreError {
+    #[error("the saved model is {saved:?}, the configuration asks for {configured:?}")]
+    OtherModel {
+        saved: &'static str,
+        configured: &'static str,
+    },
+    #[error("the saved {0} model is not valid")]
+    Invalid(&'static str),
+    #[error("the saved {0} model was trained with other settings ([compensator.{0}] changed)")]
+    OtherSettings(&'static str),
+}
+
+impl ModelState {
+    pub fn name(&self) -> &'static str {
+        match self {
+            ModelState::Raw(_) => "raw",
+            ModelState::Paper(_) => "paper",
+            ModelState::Deviation5(_) => "deviation5",
+            ModelState::Field(_) => "field",
+        }
+    }
+}
+
+/// The saved model as the configuration's model, learned state kept.
+///
+/// # Errors
+/// The saved model is another kind, or was built with other settings.
+pub fn restore(
+    cfg: &crate::config::CompensatorConfig,
+    saved: ModelState,
+) -> Result<Box<dyn Compensator>, RestoreError> {
+    use crate::config::ModelKind;
+    match (cfg.model, saved) {
+        (ModelKind::Raw, ModelState::Raw(m)) if m.is_valid() => Ok(Box::new(m)),
+        (ModelKind::Raw, ModelState::Raw(_)) => Err(RestoreError::Invalid("raw")),
+        (ModelKind::Paper, ModelState::Paper(m)) if m.config() == &cfg.paper => Ok(Box::new(m)),
+        (ModelKind::Paper, ModelState::Paper(_)) => Err(RestoreError::OtherSettings("paper")),
+        (ModelKind::Deviation5, ModelState::Deviation5(m)) if !m.is_valid() => {
+            Err(RestoreError::Invalid("deviation5"))
+        }
+        (ModelKind::Deviation5, ModelState::Deviation5(m)) if m.config() == &cfg.deviation5 => {
+            Ok(Box::new(m))
+        }
+        (ModelKind::Deviation5, ModelState::Deviation5(_)) => {
+            Err(RestoreError::OtherSettings("deviation5"))
+        }
+        (ModelKind::Field, ModelState::Field(m)) if !m.is_valid() => {
+            Err(RestoreError::Invalid("field"))
+        }
+        (ModelKind::Field, ModelState::Field(m)) if m.config() == &cfg.field => Ok(Box::new(m)),
+        (ModelKind::Field, ModelState::Field(_)) => Err(RestoreError::OtherSettings("field")),
+        (kind, saved) => Err(RestoreError::OtherModel {
+            saved: saved.name(),
+            configured: build(&crate::config::CompensatorConfig {
+                model: kind,
+                ..cfg.clone()
+            })
+            .name(),
+        }),
+    }
 }
 
 /// The model the configuration chooses, untrained.
@@ -79,5 +158,72 @@ pub fn build(cfg: &crate::config::CompensatorConfig) -> Box<dyn Compensator> {
             Box::new(deviation::DeviationCurve::new(&cfg.deviation5))
         }
         crate::config::ModelKind::Field => Box::new(field::FieldModel::new(&cfg.field)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{CompensatorConfig, ModelKind};
+
+    fn trained(model: ModelKind) -> (CompensatorConfig, Box<dyn Compensator>, CompInput) {
+        let cfg = CompensatorConfig {
+            model,
+            ..Default::default()
+        };
+        let mut c = build(&cfg);
+        let ned = [240.0, 50.0, -520.0];
+        let mut x = CompInput {
+            t_s: 0.0,
+            raw_heading_rad: 0.0,
+            roll_rad: 0.05,
+            pitch_rad: -0.03,
+            field_body_mgauss: [0.0; 3],
+            current_a: Some(3.0),
+            declination_rad: 0.2,
+            earth_field_ned_mgauss: Some(ned),
+        };
+        for k in 0..2000 {
+            let yaw = crate::angle::wrap_pi(k as f64 * 0.01);
+            x.t_s = k as f64 * 0.1;
+            x.field_body_mgauss = crate::heading::ned_to_body(ned, x.roll_rad, x.pitch_rad, yaw);
+            x.field_body_mgauss[0] += 40.0;
+            x.raw_heading_rad = crate::angle::wrap_pi(yaw + 0.1 * yaw.sin());
+            c.train(&x, yaw);
+        }
+        (cfg, c, x)
+    }
+
+    #[test]
+    fn every_model_survives_its_saved_state_and_refuses_another_kind() {
+        for &kind in ModelKind::ALL {
+            let (cfg, c, x) = trained(kind);
+            let json = serde_json::to_string(&c.save()).unwrap();
+            let back: ModelState = serde_json::from_str(&json).unwrap();
+            assert_eq!(back.name(), c.name());
+            assert!(json.contains(&format!("\"model\":\"{}\"", c.name())), "{json:.80}");
+            let restored = restore(&cfg, back.clone()).unwrap();
+            assert_eq!(restored.predict(&x), c.predict(&x), "{}", c.name());
+            let other = *ModelKind::ALL.iter().find(|k| **k != kind).unwrap();
+            let other_cfg = CompensatorConfig {
+                model: other,
+                ..cfg.clone()
+            };
+            assert!(matches!(
+                restore(&other_cfg, back),
+                Err(RestoreError::OtherModel { .. })
+            ));
+        }
+    }
+
+    #[test]
+    fn a_saved_fit_that_does_not_hold_together_is_invalid() {
+        for kind in [ModelKind::Field, ModelKind::Deviation5] {
+            let (cfg, c, _) = trained(kind);
+            let mut value = serde_json::to_value(c.save()).unwrap();
+            value["state"]["fit"]["info"][0][0] = serde_json::json!(-1.0);
+            let bad: ModelState = serde_json::from_value(value).unwrap();
+            assert!(matches!(restore(&cfg, bad), Err(RestoreError::Invalid(_))));
+        }
     }
 }

@@ -68,6 +68,10 @@ fn cholesky(a: &[[f64; N]; N]) -> Option<[[f64; N]; N]> {
     Some(l)
 }
 
+fn finite(v: &[f64]) -> bool {
+    v.iter().all(|x| x.is_finite())
+}
+
 /// `z` with `L z = b`.
 fn forward(l: &[[f64; N]; N], b: &[f64; N]) -> [f64; N] {
     let mut z = [0.0; N];
@@ -128,6 +132,29 @@ impl Wls {
             theta: prior_theta.to_vec(),
             chol,
         }
+    }
+
+    /// A deserialised fit that is safe to use: `outputs` rows everywhere,
+    /// every number finite, `info` positive definite and `chol` its factor.
+    pub fn is_valid(&self, outputs: usize) -> bool {
+        let rows_ok = |v: &Vec<[f64; N]>| v.len() == outputs && v.iter().all(|r| finite(r));
+        let flat = |m: &[[f64; N]; N]| m.iter().all(|r| finite(r));
+        let Some(l) = cholesky(&self.info) else {
+            return false;
+        };
+        let same_factor = l
+            .iter()
+            .flatten()
+            .zip(self.chol.iter().flatten())
+            .all(|(a, b)| (a - b).abs() <= 1e-9 * a.abs().max(1.0));
+        (0.5..=1.0).contains(&self.forgetting)
+            && self.prior_info.iter().all(|p| p.is_finite() && *p > 0.0)
+            && rows_ok(&self.prior_theta)
+            && rows_ok(&self.eta)
+            && rows_ok(&self.theta)
+            && flat(&self.info)
+            && flat(&self.chol)
+            && same_factor
     }
 
     /// The estimate, one row per output.
