@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::compensator::deviation::DeviationConfig;
 use crate::compensator::field::FieldConfig;
+use crate::compensator::hybrid::HybridConfig;
 use crate::compensator::paper::PaperConfig;
 pub use crate::config_error::{check_range, ConfigError};
 use crate::wavelet::WaveletDenoiser;
@@ -117,6 +118,8 @@ pub enum ModelKind {
     Deviation5,
     /// Online 3-D field calibration (hard, soft iron, current) against the WMM field.
     Field,
+    /// The field calibration, then a heading-residual model on what it leaves.
+    Hybrid,
 }
 
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
@@ -126,6 +129,7 @@ pub struct CompensatorConfig {
     pub paper: PaperConfig,
     pub deviation5: DeviationConfig,
     pub field: FieldConfig,
+    pub hybrid: HybridConfig,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -350,6 +354,7 @@ impl Config {
         self.compensator.paper.validate()?;
         self.compensator.deviation5.validate()?;
         self.compensator.field.validate()?;
+        self.compensator.hybrid.validate()?;
         let r = &self.readiness;
         check_range("readiness.min_samples", r.min_samples as f64, 1.0, 1e7)?;
         check_range("readiness.min_sectors", r.min_sectors as f64, 0.0, 12.0)?;
@@ -460,6 +465,7 @@ mod tests {
             ("paper", ModelKind::Paper),
             ("deviation5", ModelKind::Deviation5),
             ("field", ModelKind::Field),
+            ("hybrid", ModelKind::Hybrid),
         ] {
             let text = format!("[compensator]\nmodel = \"{name}\"\n");
             let cfg = Config::from_toml_str(&text, Path::new("c.toml")).unwrap();

@@ -16,7 +16,8 @@
 //!   ([`compensator::paper`]: the paper's network trained by a global EKF;
 //!   [`compensator::deviation`]: the five-term deviation curve by recursive least squares;
 //!   [`compensator::field`]: online hard/soft-iron and current calibration against the
-//!   WMM field; [`compensator::wls`]: the regularised weighted least squares both fit with).
+//!   WMM field; [`compensator::hybrid`]: the field calibration, then a heading
+//!   model on what it leaves; [`compensator::wls`]: the regularised weighted least squares both fit with).
 //! - [`wavelet`]: causal sliding-window Daubechies wavelet denoiser, one per field axis.
 //! - [`readiness`]: when a model has earned the right to send heading.
 //! - [`bridge`]: the sans-I/O core: message in, messages to send out.

@@ -6,6 +6,7 @@
 
 pub mod deviation;
 pub mod field;
+pub mod hybrid;
 pub mod paper;
 pub mod raw;
 pub mod wls;
@@ -79,5 +80,6 @@ pub fn build(cfg: &crate::config::CompensatorConfig) -> Box<dyn Compensator> {
             Box::new(deviation::DeviationCurve::new(&cfg.deviation5))
         }
         crate::config::ModelKind::Field => Box::new(field::FieldModel::new(&cfg.field)),
+        crate::config::ModelKind::Hybrid => Box::new(hybrid::Hybrid::new(cfg)),
     }
 }
