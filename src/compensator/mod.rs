@@ -6,6 +6,7 @@
 
 pub mod deviation;
 pub mod field;
+pub mod hybrid;
 pub mod paper;
 pub mod raw;
 pub mod wls;
@@ -83,6 +84,7 @@ pub enum ModelState {
     Paper(paper::PaperNet),
     Deviation5(deviation::DeviationCurve),
     Field(field::FieldModel),
+    Hybrid(hybrid::HybridState),
 }
 
 /// A saved model that does not fit the configuration.
@@ -106,6 +108,7 @@ impl ModelState {
             ModelState::Paper(_) => "paper",
             ModelState::Deviation5(_) => "deviation5",
             ModelState::Field(_) => "field",
+            ModelState::Hybrid(_) => "hybrid",
         }
     }
 }
@@ -138,6 +141,7 @@ pub fn restore(
         }
         (ModelKind::Field, ModelState::Field(m)) if m.config() == &cfg.field => Ok(Box::new(m)),
         (ModelKind::Field, ModelState::Field(_)) => Err(RestoreError::OtherSettings("field")),
+        (ModelKind::Hybrid, ModelState::Hybrid(h)) => Ok(Box::new(hybrid::Hybrid::restore(cfg, h)?)),
         (kind, saved) => Err(RestoreError::OtherModel {
             saved: saved.name(),
             configured: build(&crate::config::CompensatorConfig {
@@ -158,6 +162,7 @@ pub fn build(cfg: &crate::config::CompensatorConfig) -> Box<dyn Compensator> {
             Box::new(deviation::DeviationCurve::new(&cfg.deviation5))
         }
         crate::config::ModelKind::Field => Box::new(field::FieldModel::new(&cfg.field)),
+        crate::config::ModelKind::Hybrid => Box::new(hybrid::Hybrid::new(cfg)),
     }
 }
 
