@@ -438,6 +438,29 @@ mod tests {
     }
 
     #[test]
+    fn the_example_configs_load_and_say_what_their_vehicle_needs() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/examples");
+        let load = |name: &str| match Config::load(&dir.join(name)) {
+            Ok(c) => c,
+            Err(e) => panic!("{e}"),
+        };
+        let rover = load("ardupilot-rover.toml");
+        let copter = load("ardupilot-copter.toml");
+        let px4 = load("px4-copter.toml");
+        for c in [&rover, &copter, &px4] {
+            assert_eq!(c.state.dir.as_deref(), Some(Path::new("/var/lib/magbridge")));
+            assert!(c.link.connect.starts_with("serial:"), "{}", c.link.connect);
+        }
+        // ArduPilot switches EKF3 source sets; PX4 has none.
+        assert!(rover.output.switch_source_set && copter.output.switch_source_set);
+        assert!(!px4.output.switch_source_set);
+        // PX4 stops fusing external vision after ~400 ms of silence.
+        assert!(px4.output.rate_hz >= 10.0);
+        let count = std::fs::read_dir(&dir).map_or(0, |d| d.count());
+        assert_eq!(count, 3, "a new example gets a check here");
+    }
+
+    #[test]
     fn out_of_range_value_names_file_key_value_and_range() {
         let e = Config::from_toml_str("[output]\nrate_hz = -3\n", Path::new("config/x.toml"))
             .unwrap_err()
