@@ -116,3 +116,103 @@ mod tests {
         assert_eq!(sector(PI, 12), 6);
     }
 }
+
+#[cfg(test)]
+mod props {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// Angles up to a few thousand turns either way: far enough to test the
+    /// wrapping, near enough that `sin` and `rem_euclid` agree to 1e-9.
+    fn angle() -> impl Strategy<Value = f64> {
+        prop_oneof![
+            -1e4..1e4f64,
+            -4.0 * PI..4.0 * PI,
+            Just(PI),
+            Just(-PI),
+            Just(0.0),
+            Just(TAU),
+        ]
+    }
+
+    fn same_direction(a: f64, b: f64) -> bool {
+        (a.sin() - b.sin()).abs() < 1e-9 && (a.cos() - b.cos()).abs() < 1e-9
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(512))]
+
+        #[test]
+        fn wrap_lands_in_range_and_keeps_the_direction(a in angle()) {
+            let w = wrap_pi(a);
+            prop_assert!(w > -PI && w <= PI, "{w}");
+            prop_assert!(same_direction(w, a));
+            let z = wrap_2pi(a);
+            prop_assert!((0.0..TAU).contains(&z), "{z}");
+            prop_assert!(same_direction(z, a));
+            prop_assert_eq!(wrap_pi(w), w);
+        }
+
+        #[test]
+        fn difference_is_the_short_signed_way(a in angle(), b in angle(), k in -3i32..=3) {
+            let d = diff(a, b);
+            prop_assert!(d > -PI && d <= PI, "{d}");
+            prop_assert!(same_direction(b + d, a));
+            // Antisymmetric away from the half turn, where both signs are the same arc.
+            if d.abs() < PI - 1e-9 {
+                prop_assert!((diff(b, a) + d).abs() < 1e-9);
+            }
+            // Whole turns added to either side change nothing.
+            let turned = diff(a + f64::from(k) * TAU, b);
+            prop_assert!(same_direction(turned, d) && (turned.abs() - d.abs()).abs() < 1e-9);
+            prop_assert!(diff(a, a).abs() < 1e-9);
+        }
+
+        #[test]
+        fn interpolation_stays_on_the_short_arc(a in angle(), b in angle(), t in 0.0..=1.0f64) {
+            let m = lerp(a, b, t);
+            prop_assert!(m > -PI && m <= PI);
+            prop_assert!(same_direction(lerp(a, b, 0.0), a));
+            prop_assert!(same_direction(lerp(a, b, 1.0), b));
+            let whole = diff(b, a).abs();
+            let (to_a, to_b) = (diff(m, a).abs(), diff(b, m).abs());
+            prop_assert!((to_a + to_b - whole).abs() < 1e-9, "{to_a} + {to_b} vs {whole}");
+            prop_assert!((to_a - t * whole).abs() < 1e-9);
+        }
+
+        #[test]
+        fn circular_mean_turns_with_its_inputs(
+            centre in -PI..PI,
+            spread in prop::collection::vec(-1.5..1.5f64, 1..50),
+            turn in -10.0..10.0f64,
+            k in prop::collection::vec(-2i32..=2, 50),
+        ) {
+            // Angles within ±1.5 rad of a centre, some given whole extra turns.
+            let angles: Vec<f64> = spread
+                .iter()
+                .zip(&k)
+                .map(|(s, k)| centre + s + f64::from(*k) * TAU)
+                .collect();
+            let m = circular_mean(angles.iter().copied()).unwrap();
+            prop_assert!(m > -PI && m <= PI);
+            // Inside the arc the angles span, so within 1.5 rad of the centre.
+            prop_assert!(diff(m, centre).abs() <= 1.5 + 1e-9);
+            let turned = circular_mean(angles.iter().map(|a| a + turn)).unwrap();
+            prop_assert!(same_direction(turned, m + turn), "{turned} vs {m} + {turn}");
+            let mut reversed = angles.clone();
+            reversed.reverse();
+            prop_assert!(diff(circular_mean(reversed).unwrap(), m).abs() < 1e-9);
+            prop_assert!(diff(circular_mean([centre; 7]).unwrap(), centre).abs() < 1e-9);
+        }
+
+        #[test]
+        fn sectors_partition_the_circle(a in angle(), n in 1usize..=360) {
+            let s = sector(a, n);
+            prop_assert!(s < n);
+            let width = TAU / n as f64;
+            let start = s as f64 * width;
+            let z = wrap_2pi(a);
+            prop_assert!(z >= start - 1e-9 && z < start + width + 1e-9, "{z} not in sector {s} of {n}");
+        }
+    }
+}

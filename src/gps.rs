@@ -255,3 +255,101 @@ mod tests {
         assert_eq!(g.state(), GpsState::Lost);
     }
 }
+
+#[cfg(test)]
+mod props {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[derive(Debug, Clone)]
+    enum Step {
+        Report { dt_s: f64, report: GpsReport, forced: bool },
+        Time { dt_s: f64, forced: bool },
+    }
+
+    fn report() -> impl Strategy<Value = GpsReport> {
+        let float = || {
+            prop_oneof![
+                4 => 0.0..8.0f64,
+                1 => Just(f64::NAN),
+                1 => Just(f64::INFINITY),
+                1 => Just(-1.0),
+            ]
+        };
+        (
+            0u8..=8,
+            prop::option::of(0u8..=20),
+            prop::option::of(float()),
+            prop::option::of(float()),
+            prop::option::of(float()),
+        )
+            .prop_map(|(fix_type, satellites, hdop, h_acc_m, vel_acc_m_s)| GpsReport {
+                boot_s: None,
+                fix_type,
+                satellites,
+                hdop,
+                h_acc_m,
+                vel_acc_m_s,
+                lat_deg: 0.0,
+                lon_deg: 0.0,
+                alt_m: 0.0,
+            })
+    }
+
+    fn step() -> impl Strategy<Value = Step> {
+        prop_oneof![
+            4 => (0.0..2.0f64, report(), prop::bool::weighted(0.05))
+                .prop_map(|(dt_s, report, forced)| Step::Report { dt_s, report, forced }),
+            1 => (0.0..3.0f64, prop::bool::weighted(0.05))
+                .prop_map(|(dt_s, forced)| Step::Time { dt_s, forced }),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(256))]
+
+        /// Whatever the reports and their timing: healthy only while the last
+        /// report passed, no timeout or forced outage came after it, and every
+        /// report for `healthy_after_s` before it passed too; once it has been
+        /// healthy it is never "acquiring" again.
+        #[test]
+        fn never_healthy_while_the_last_report_fails(
+            steps in prop::collection::vec(step(), 1..300),
+            healthy_after_s in prop_oneof![Just(0.0), Just(2.0), Just(10.0)],
+        ) {
+            let cfg = GpsConfig { healthy_after_s, ..GpsConfig::default() };
+            let mut g = GpsHealth::new(&cfg);
+            let mut t = 0.0;
+            let mut last_passed = false;
+            let mut passing_since: Option<f64> = None;
+            let mut was_healthy = false;
+            for s in steps {
+                match s {
+                    Step::Report { dt_s, report, forced } => {
+                        t += dt_s;
+                        let verdict = g.on_report(t, &report, forced);
+                        prop_assert_eq!(verdict.is_ok(), !forced && g.check(&report).is_ok());
+                        last_passed = verdict.is_ok();
+                        passing_since = if last_passed { passing_since.or(Some(t)) } else { None };
+                    }
+                    Step::Time { dt_s, forced } => {
+                        t += dt_s;
+                        if g.on_time(t, forced).is_some() {
+                            last_passed = false;
+                            passing_since = None;
+                        }
+                    }
+                }
+                let state = g.state();
+                if state == GpsState::Healthy {
+                    prop_assert!(last_passed, "healthy after a failing report at {t}");
+                    let since = passing_since.unwrap_or(f64::INFINITY);
+                    prop_assert!(t - since >= healthy_after_s - 1e-9, "healthy after {} s", t - since);
+                    was_healthy = true;
+                } else if was_healthy {
+                    prop_assert_eq!(state, GpsState::Lost);
+                }
+            }
+        }
+    }
+}

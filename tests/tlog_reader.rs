@@ -4,6 +4,7 @@
 use std::path::Path;
 
 use magbridge::tlog::{Record, TlogDecoder, TlogReader};
+use proptest::prelude::*;
 
 fn bundled(name: &str) -> Vec<u8> {
     std::fs::read(
@@ -66,4 +67,49 @@ fn garbage_between_records_is_skipped_and_counted() {
     let (got, skipped) = decode_in_chunks(&dirty, |i| 97 + i % 5);
     assert!(got == whole);
     assert_eq!(skipped, stray + 3896);
+}
+
+/// A reader that hands out its bytes in the given chunk sizes, in turn.
+struct Chunked<'a> {
+    bytes: &'a [u8],
+    sizes: Vec<usize>,
+    i: usize,
+}
+
+impl std::io::Read for Chunked<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.sizes[self.i % self.sizes.len()]
+            .min(buf.len())
+            .min(self.bytes.len());
+        self.i += 1;
+        buf[..n].copy_from_slice(&self.bytes[..n]);
+        self.bytes = &self.bytes[n..];
+        Ok(n)
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+
+    /// Any stretch of a real log, cut anywhere (mid-record too), read in any
+    /// chunk sizes through `TlogReader` or pushed in any pieces into the
+    /// decoder, gives the records a single read gives.
+    #[test]
+    fn any_split_of_a_real_log_gives_the_same_records(
+        start in 0usize..400_000,
+        len in 1usize..40_000,
+        reads in prop::collection::vec(1usize..5000, 1..12),
+        pushes in prop::collection::vec(1usize..700, 1..12),
+    ) {
+        let bytes = bundled("copter-survey_seed1.tlog");
+        let start = start.min(bytes.len() - 1);
+        let slice = &bytes[start..(start + len).min(bytes.len())];
+        let whole: Vec<Record> = TlogReader::new(slice).map(|r| r.unwrap()).collect();
+        let read: Vec<Record> = TlogReader::new(Chunked { bytes: slice, sizes: reads, i: 0 })
+            .map(|r| r.unwrap())
+            .collect();
+        prop_assert!(read == whole);
+        let (pushed, _) = decode_in_chunks(slice, |i| pushes[i % pushes.len()]);
+        prop_assert!(pushed == whole);
+    }
 }

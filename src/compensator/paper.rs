@@ -1643,4 +1643,58 @@ mod tests {
         value["buffer"]["cursor"] = serde_json::json!(1_000_000);
         assert!(serde_json::from_value::<PaperNet>(value).is_err());
     }
+
+    mod props {
+        use super::*;
+        use proptest::prelude::*;
+
+        /// A training sample: heading and reference anywhere (seam, repeats,
+        /// 180° outliers), now and then a non-finite one.
+        fn sample() -> impl Strategy<Value = (f64, f64)> {
+            let heading = || {
+                prop_oneof![
+                    8 => -PI..=PI,
+                    1 => Just(PI),
+                    1 => Just(-PI + 1e-12),
+                    1 => Just(f64::NAN),
+                    1 => -1e6..1e6f64,
+                ]
+            };
+            (heading(), heading())
+        }
+
+        proptest! {
+            #![proptest_config(ProptestConfig::with_cases(48))]
+
+            /// For any sequence of samples, accepted or gated, and any network
+            /// size: the weight covariance stays symmetric positive definite
+            /// with its diagonal in [p_min, p0], and the weights finite.
+            #[test]
+            fn covariance_stays_spd_for_any_samples(
+                samples in prop::collection::vec(sample(), 1..400),
+                hidden in 1usize..=12,
+                gate_after in 0u64..60,
+                revisits in 0usize..=3,
+            ) {
+                let cfg = PaperConfig {
+                    hidden,
+                    gate_after,
+                    revisit_per_sample: revisits,
+                    ..PaperConfig::default()
+                };
+                prop_assume!(cfg.validate().is_ok());
+                let mut net = PaperNet::new(&cfg);
+                for (k, &(m, d)) in samples.iter().enumerate() {
+                    net.train(&input(m), d);
+                    if k % 50 == 49 {
+                        assert_symmetric_positive_definite(&net);
+                    }
+                }
+                assert_symmetric_positive_definite(&net);
+                prop_assert!(net.weights().iter().all(|w| w.is_finite()));
+                let est = net.predict(&input(0.3));
+                prop_assert!(est.heading_rad.is_finite() && est.variance_rad2 > 0.0);
+            }
+        }
+    }
 }

@@ -319,3 +319,54 @@ mod tests {
         assert!((w.output(0, &[1.0, 0.0, 0.0, 0.0, 0.0]) - 3.0).abs() < 1e-6);
     }
 }
+
+#[cfg(test)]
+mod props {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// A regressor value: ordinary, zero, huge, tiny, or now and then not finite.
+    fn value() -> impl Strategy<Value = f64> {
+        prop_oneof![
+            8 => -10.0..10.0f64,
+            2 => Just(0.0),
+            1 => -1e8..1e8f64,
+            1 => Just(1e150),
+            1 => Just(1e-200),
+            1 => Just(f64::NAN),
+            1 => Just(f64::INFINITY),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(128))]
+
+        /// For any samples, accepted or refused: the information stays
+        /// symmetric positive definite with `chol` its factor, the trace
+        /// capped, the estimate finite; a refused update changes nothing.
+        #[test]
+        fn information_stays_positive_definite(
+            samples in prop::collection::vec((prop::array::uniform5(value()), value(), value()), 1..300),
+            forgetting in prop_oneof![Just(1.0), 0.5..1.0f64],
+            prior in prop_oneof![Just(1e-6), Just(1e-3), Just(1.0), Just(1e3)],
+        ) {
+            let mut w = Wls::new(&[[0.0; N], [1.0; N]], [prior; N], forgetting);
+            for (phi, y0, y1) in samples {
+                let before = w.clone();
+                if !w.update(&phi, &[y0, y1]) {
+                    prop_assert_eq!(&w, &before);
+                }
+                let info = w.information();
+                for i in 0..N {
+                    for j in 0..N {
+                        prop_assert_eq!(info[i][j], info[j][i]);
+                    }
+                }
+                prop_assert!(cholesky(info).is_some(), "info not positive definite: {:?}", info);
+                let trace: f64 = (0..N).map(|i| info[i][i]).sum();
+                prop_assert!(trace <= MAX_TRACE * (1.0 + 1e-12));
+                prop_assert!(w.is_valid(2));
+            }
+        }
+    }
+}
