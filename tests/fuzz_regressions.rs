@@ -1,0 +1,62 @@
+//! Every input a fuzz target ever crashed or hung on, kept in
+//! `fuzz/regressions/<target>/`, through the same harness function the
+//! target runs (`tests/harness/mod.rs`): a normal test, so each fixed bug
+//! stays fixed on stable Rust without the fuzz toolchain.
+
+mod harness;
+
+use std::path::Path;
+
+fn run_all(target: &str, harness: fn(&[u8])) -> usize {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("fuzz/regressions")
+        .join(target);
+    let mut files: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file() && p.file_name().is_some_and(|n| n != ".gitkeep"))
+        .collect();
+    files.sort();
+    for f in &files {
+        let bytes = std::fs::read(f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        eprintln!("{}", f.display());
+        harness(&bytes);
+    }
+    files.len()
+}
+
+#[test]
+fn tlog_regressions() {
+    run_all("tlog", harness::tlog);
+}
+
+#[test]
+fn core_regressions() {
+    run_all("core", harness::core);
+}
+
+#[test]
+fn config_regressions() {
+    run_all("config", harness::config);
+}
+
+/// The harnesses themselves on inputs that must pass: empty, and a slice of a
+/// real log (tlog and, with its length prefix, core), so that a harness that
+/// panics on good input is caught here, not only under the fuzzer.
+#[test]
+fn the_harnesses_pass_on_good_input() {
+    let log = std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("sitl-logs/car-loop_seed1.tlog"))
+        .unwrap();
+    let slice = &log[..60_000];
+    harness::tlog(&[]);
+    harness::tlog(slice);
+    harness::core(&[]);
+    let mut input = (slice.len() as u16).to_be_bytes().to_vec();
+    input.extend_from_slice(slice);
+    harness::core(&input);
+    input.extend_from_slice(&[7, 1, 1, 0, 3, 9, 4, 2, 2, 5, 0xff, 6, 1]);
+    harness::core(&input);
+    harness::config(b"");
+    harness::config(magbridge::config::DEFAULT_TOML.as_bytes());
+    harness::config(b"[output]\nrate_hz = 0\n");
+}
