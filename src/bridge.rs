@@ -70,6 +70,25 @@ pub enum Event {
         yaw_rad: f64,
         variance_rad2: f64,
     },
+    /// Input the training gate refused (each is also counted in [`Counters`]).
+    Refused { t_s: f64, why: Refusal },
+}
+
+/// Why the training gate refused a sample or a report.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Refusal {
+    /// A magnetometer sample whose magnitude is not a compass reading.
+    ImplausibleField { magnitude_mgauss: f64 },
+    /// An ATTITUDE whose yaw moved `unexplained_rad` more than its yaw rate says.
+    AttitudeJump { unexplained_rad: f64 },
+    /// A training sample inside the time around an attitude jump.
+    SuspectReference,
+    /// A lasting reference step, judged against the magnetometer.
+    ReferenceStep { step_rad: f64, followed: bool },
+    /// A GPS position `distance_m` from the previous one, `dt_s` later.
+    GpsJump { distance_m: f64, dt_s: f64 },
+    /// A training sample while GPS positions were jumping.
+    SuspectGps,
 }
 
 /// Receives the core's events. The default does nothing.
@@ -83,6 +102,7 @@ impl Observer for NoObserver {}
 
 /// Counts of what came in and what was done with it.
 #[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct Counters {
     /// Messages from the autopilot that the bridge reads.
     pub telemetry: u64,
@@ -99,6 +119,24 @@ pub struct Counters {
     pub training_rejected: u64,
     pub sent: u64,
     pub reboots: u32,
+    /// Magnetometer samples skipped because the field's magnitude is not a
+    /// compass reading (near zero, or far beyond the Earth's field).
+    pub mag_skipped_implausible_field: u64,
+    /// ATTITUDE yaw increments that the autopilot's own yaw rate does not
+    /// explain (a glitch, or a reset of its yaw).
+    pub attitude_jumps: u64,
+    /// Training samples refused because the reference yaw around them jumped
+    /// (or a lasting step was still being judged).
+    pub training_skipped_attitude_jump: u64,
+    /// Lasting reference steps the magnetometer agreed with (followed), and
+    /// those it did not (taken out of the reference from then on).
+    pub reference_steps_followed: u64,
+    pub reference_steps_ignored: u64,
+    /// GPS positions (GPS_RAW_INT or GLOBAL_POSITION_INT) further from the
+    /// previous one than the vehicle could have gone: not used.
+    pub gps_position_jumps: u64,
+    /// Training samples refused because GPS positions were jumping.
+    pub training_skipped_gps_jump: u64,
 }
 
 /// Carries a heading between magnetometer samples with the autopilot's yaw:
@@ -163,6 +201,129 @@ struct PendingMag {
     field: [f64; 3],
 }
 
+/// Judges ATTITUDE's yaw as a training reference. A yaw increment between two
+/// ATTITUDEs that the autopilot's own rates (the yaw angle's rate from
+/// `yawspeed` and `pitchspeed` at that roll and pitch, integrated by the
+/// trapezoid rule) do not explain is a jump of the reference, not of the
+/// vehicle: a glitch, or a reset of the autopilot's yaw. The time around it
+/// is suspect (no training). A jump that is not undone is a lasting step; a
+/// ready model's predictions (the magnetometer's view) then decide whether
+/// the step is followed (the autopilot corrected its yaw towards the
+/// magnetometer) or taken out of the reference from then on (it did not: the
+/// vehicle did not turn, the gyro and the magnetometer agree on that).
+#[derive(Debug, Clone, Default)]
+struct ReferenceGuard {
+    /// The previous ATTITUDE: core time, yaw, yaw rate.
+    last: Option<(f64, f64, f64)>,
+    /// Core-time windows (from, to) around jumps: no training inside.
+    suspect: VecDeque<(f64, f64)>,
+    /// Steps taken out of ATTITUDE.yaw before it is trained on, rad.
+    correction_rad: f64,
+    /// A lasting step being judged.
+    judging: Option<StepJudgement>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct StepJudgement {
+    step_rad: f64,
+    votes: u32,
+    /// Squared disagreement of the model with the reference with the step
+    /// followed, and with it taken out.
+    se_follow: f64,
+    se_ignore: f64,
+}
+
+impl ReferenceGuard {
+    /// Increments over longer gaps are not judged: the rate may have changed.
+    const MAX_DT_S: f64 = 1.0;
+    /// Unexplained yaw allowed: this, plus half the increment the rate explains.
+    const TOLERANCE_RAD: f64 = 10.0 * std::f64::consts::PI / 180.0;
+    /// Magnetometer samples a lasting step is judged on.
+    const VOTES: u32 = 20;
+    const MAX_WINDOWS: usize = 16;
+
+    /// An ATTITUDE at core time `t_s`: the unexplained part of its yaw
+    /// increment when that is a jump. `hold_s` extends the suspect time past
+    /// it (samples may use an attitude up to that old).
+    fn on_attitude(&mut self, t_s: f64, yaw: f64, rate: f64, hold_s: f64) -> Option<f64> {
+        let last = self.last.replace((t_s, yaw, rate));
+        let (t0, yaw0, rate0) = last?;
+        let dt = t_s - t0;
+        if !(dt > 0.0 && dt <= Self::MAX_DT_S && rate.is_finite() && rate0.is_finite()) {
+            return None;
+        }
+        let explained = 0.5 * (rate + rate0) * dt;
+        let unexplained = angle::diff(angle::diff(yaw, yaw0), explained);
+        if unexplained.abs() <= Self::TOLERANCE_RAD + 0.5 * explained.abs() {
+            return None;
+        }
+        if self.suspect.len() == Self::MAX_WINDOWS {
+            self.suspect.pop_front();
+        }
+        self.suspect.push_back((t0, t_s + hold_s));
+        Some(unexplained)
+    }
+
+    /// A jump of `step` rad: judged while `ready` (there is a model to judge
+    /// with), else followed at once. A jump that undoes the one being judged
+    /// (a glitch) ends the judgement.
+    fn on_jump(&mut self, step: f64, ready: bool) {
+        let pending = self.judging.map_or(0.0, |j| j.step_rad);
+        let total = angle::wrap_pi(pending + step);
+        self.judging = (ready && total.abs() > Self::TOLERANCE_RAD).then_some(StepJudgement {
+            step_rad: total,
+            votes: 0,
+            se_follow: 0.0,
+            se_ignore: 0.0,
+        });
+    }
+
+    fn suspect(&mut self, t_s: f64) -> bool {
+        while self.suspect.front().is_some_and(|w| w.1 < t_s - 60.0) {
+            self.suspect.pop_front();
+        }
+        self.suspect.iter().any(|&(a, b)| t_s > a && t_s <= b)
+    }
+
+    /// The reference to train on for a sample at `t_s` whose attitude yaw is
+    /// `yaw` and whose prediction (before training) is `predicted`; `None`
+    /// while the reference is suspect or a step is being judged. A finished
+    /// judgement is returned as `(step, followed)`.
+    fn reference(&mut self, t_s: f64, yaw: f64, predicted: f64) -> (Option<f64>, Option<(f64, bool)>) {
+        if self.suspect(t_s) {
+            return (None, None);
+        }
+        let Some(mut j) = self.judging else {
+            return (Some(angle::wrap_pi(yaw - self.correction_rad)), None);
+        };
+        if predicted.is_finite() {
+            let follow = angle::diff(yaw - self.correction_rad, predicted);
+            let ignore = angle::diff(yaw - self.correction_rad - j.step_rad, predicted);
+            j.se_follow += follow * follow;
+            j.se_ignore += ignore * ignore;
+            j.votes += 1;
+        }
+        if j.votes < Self::VOTES {
+            self.judging = Some(j);
+            return (None, None);
+        }
+        self.judging = None;
+        let followed = j.se_follow <= j.se_ignore;
+        if !followed {
+            self.correction_rad = angle::wrap_pi(self.correction_rad + j.step_rad);
+        }
+        (None, Some((j.step_rad, followed)))
+    }
+}
+
+/// The last position report: core time, latitude, longitude (degrees).
+#[derive(Debug, Clone, Copy)]
+struct Fix {
+    t_s: f64,
+    lat_deg: f64,
+    lon_deg: f64,
+}
+
 /// The sans-I/O bridge.
 pub struct Bridge {
     cfg: Config,
@@ -195,6 +356,13 @@ pub struct Bridge {
     /// magnetometer sample confirm them (or, differing, make it start fresh).
     expect_system_id: Option<u8>,
     expect_compass: Option<CompassId>,
+    /// Whether ATTITUDE's yaw is fit to train on.
+    reference: ReferenceGuard,
+    /// The previous position report of each source (GPS_RAW_INT,
+    /// GLOBAL_POSITION_INT), to tell a jump.
+    last_fix: [Option<Fix>; 2],
+    /// No training on samples up to this core time: GPS positions were jumping.
+    gps_suspect_until_s: f64,
 }
 
 impl Bridge {
@@ -242,6 +410,9 @@ impl Bridge {
             compass_in_use: None,
             expect_system_id: None,
             expect_compass: None,
+            reference: ReferenceGuard::default(),
+            last_fix: [None; 2],
+            gps_suspect_until_s: f64::NEG_INFINITY,
         }
     }
 
@@ -418,13 +589,13 @@ impl Bridge {
                 let was = self.gps.state();
                 let verdict = self.gps.on_report(self.clock.now_s(), &g, forced);
                 if g.fix_type >= 2 && (g.lat_deg != 0.0 || g.lon_deg != 0.0) {
-                    self.position = Some((g.lat_deg, g.lon_deg, g.alt_m));
+                    self.on_position(0, g.lat_deg, g.lon_deg, g.alt_m, obs);
                 }
                 self.gps_changed(was, verdict.err(), obs);
             }
             Telemetry::Position(p) => {
                 if p.lat_deg != 0.0 || p.lon_deg != 0.0 {
-                    self.position = Some((p.lat_deg, p.lon_deg, p.alt_m));
+                    self.on_position(1, p.lat_deg, p.lon_deg, p.alt_m, obs);
                 }
             }
             Telemetry::Battery { current_a } => self.current_a = Some(current_a),
@@ -479,6 +650,21 @@ impl Bridge {
             .all(|v| v.is_finite())
         {
             return;
+        }
+        let hold_s = self.cfg.input.max_attitude_age_s;
+        if let Some(jump) = self
+            .reference
+            .on_attitude(t_s, a.yaw_rad, a.euler_yaw_rate_rad_s, hold_s)
+        {
+            self.counters.attitude_jumps += 1;
+            let ready = self.readiness.verdict().is_ok();
+            self.reference.on_jump(jump, ready);
+            obs.event(&Event::Refused {
+                t_s,
+                why: Refusal::AttitudeJump {
+                    unexplained_rad: jump,
+                },
+            });
         }
         self.attitudes.push(Attitude {
             t_s,
@@ -594,6 +780,17 @@ impl Bridge {
                 return;
             }
         };
+        let magnitude = p.field.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if !field_is_plausible(magnitude, wmm.map(|f| f.ned_mgauss)) {
+            self.counters.mag_skipped_implausible_field += 1;
+            obs.event(&Event::Refused {
+                t_s: p.t_s,
+                why: Refusal::ImplausibleField {
+                    magnitude_mgauss: magnitude,
+                },
+            });
+            return;
+        }
         let raw = angle::wrap_pi(
             heading::magnetic_heading(p.field, att.roll_rad, att.pitch_rad) + declination,
         );
@@ -624,12 +821,17 @@ impl Bridge {
         };
         let compensated = self.model.predict(&x);
         let gps = self.gps.state();
-        let trained = gps == GpsState::Healthy;
-        if trained {
-            let outcome = self.model.train(&x, att.yaw_rad);
+        let reference = if gps == GpsState::Healthy {
+            self.training_reference(p.t_s, att.yaw_rad, &compensated, obs)
+        } else {
+            None
+        };
+        let trained = reference.is_some();
+        if let Some(reference) = reference {
+            let outcome = self.model.train(&x, reference);
             if outcome.accepted {
                 self.counters.training_samples += 1;
-                self.readiness.record(att.yaw_rad, outcome.innovation_rad);
+                self.readiness.record(reference, outcome.innovation_rad);
             } else {
                 self.counters.training_rejected += 1;
             }
@@ -643,6 +845,97 @@ impl Bridge {
             gps,
             trained,
         }));
+    }
+
+    /// The training gate: the reference to train a sample at `t_s` on, or
+    /// `None` (counted, with an event) when GPS positions were jumping or the
+    /// attitude's yaw is suspect around this time.
+    fn training_reference(
+        &mut self,
+        t_s: f64,
+        yaw_rad: f64,
+        predicted: &Estimate,
+        obs: &mut dyn Observer,
+    ) -> Option<f64> {
+        if t_s <= self.gps_suspect_until_s {
+            self.counters.training_skipped_gps_jump += 1;
+            obs.event(&Event::Refused {
+                t_s,
+                why: Refusal::SuspectGps,
+            });
+            return None;
+        }
+        let (reference, judged) = self
+            .reference
+            .reference(t_s, yaw_rad, predicted.heading_rad);
+        if let Some((step_rad, followed)) = judged {
+            if followed {
+                self.counters.reference_steps_followed += 1;
+            } else {
+                self.counters.reference_steps_ignored += 1;
+            }
+            tracing::warn!(
+                t_s,
+                step_deg = step_rad.to_degrees(),
+                followed,
+                "the autopilot's yaw stepped without turning: {}",
+                if followed {
+                    "the magnetometer agrees with the new yaw, following it"
+                } else {
+                    "the magnetometer does not agree, training on the yaw without the step"
+                }
+            );
+            obs.event(&Event::Refused {
+                t_s,
+                why: Refusal::ReferenceStep { step_rad, followed },
+            });
+        }
+        if reference.is_none() {
+            self.counters.training_skipped_attitude_jump += 1;
+            obs.event(&Event::Refused {
+                t_s,
+                why: Refusal::SuspectReference,
+            });
+        }
+        reference
+    }
+
+    /// A position reported by `source` (0 GPS_RAW_INT, 1 GLOBAL_POSITION_INT):
+    /// used unless it is further from that source's previous report than the
+    /// vehicle could have gone (a GPS that claims a fix while jumping). A jump
+    /// also stops training for [`GPS_JUMP_HOLD_S`]. A position that stays
+    /// where it jumped to is taken at its second report.
+    fn on_position(
+        &mut self,
+        source: usize,
+        lat_deg: f64,
+        lon_deg: f64,
+        alt_m: f64,
+        obs: &mut dyn Observer,
+    ) {
+        let t_s = self.clock.now_s();
+        let fix = Fix {
+            t_s,
+            lat_deg,
+            lon_deg,
+        };
+        let Some(slot) = self.last_fix.get_mut(source) else {
+            return;
+        };
+        if let Some(last) = slot.replace(fix) {
+            let dt_s = (t_s - last.t_s).max(0.0);
+            let distance_m = heading::distance_m(last.lat_deg, last.lon_deg, lat_deg, lon_deg);
+            if !(distance_m <= MAX_SPEED_M_S * dt_s + POSITION_SLACK_M) {
+                self.counters.gps_position_jumps += 1;
+                self.gps_suspect_until_s = t_s + GPS_JUMP_HOLD_S;
+                obs.event(&Event::Refused {
+                    t_s,
+                    why: Refusal::GpsJump { distance_m, dt_s },
+                });
+                return;
+            }
+        }
+        self.position = Some((lat_deg, lon_deg, alt_m));
     }
 
     fn maybe_send(&mut self, out: &mut Vec<Outgoing>, obs: &mut dyn Observer) {
@@ -709,6 +1002,31 @@ impl Bridge {
         self.fusion.reset();
         self.reset_counter = self.reset_counter.wrapping_add(1);
     }
+}
+
+/// Fastest a vehicle is taken to move between position reports (a fast
+/// fixed-wing), and what two reports of one place may differ by (GPS noise,
+/// the EKF's position against the receiver's).
+const MAX_SPEED_M_S: f64 = 150.0;
+const POSITION_SLACK_M: f64 = 100.0;
+/// Training stays off this long after a position jump: the autopilot's yaw
+/// leans on GPS and may have been pulled by it.
+const GPS_JUMP_HOLD_S: f64 = 2.0;
+
+/// Whether a field of `magnitude` mG can be a compass reading: within a
+/// factor of four of the Earth's field where it is known (hard and soft iron
+/// change the magnitude, but not by that much on a vehicle that can navigate
+/// by compass), else between 20 and 20 000 mG. A stuck-at-zero or saturated
+/// compass falls outside.
+fn field_is_plausible(magnitude: f64, earth_ned_mgauss: Option<[f64; 3]>) -> bool {
+    let earth = earth_ned_mgauss
+        .map(|f| f.iter().map(|v| v * v).sum::<f64>().sqrt())
+        .filter(|e| e.is_finite() && *e > 1.0);
+    let (lo, hi) = match earth {
+        Some(e) => (0.25 * e, 4.0 * e),
+        None => (20.0, 20_000.0),
+    };
+    magnitude >= lo && magnitude <= hi
 }
 
 /// Position variance sent: the bridge knows no position, so a large finite
@@ -851,6 +1169,67 @@ mod tests {
         );
         let c = b.counters();
         assert_eq!((c.before_autopilot, c.foreign, c.mag_samples), (1, 2, 0));
+    }
+
+    #[test]
+    fn given_a_one_sample_yaw_glitch_then_the_time_around_it_is_not_trained_on() {
+        let mut g = ReferenceGuard::default();
+        let deg = f64::to_radians;
+        // Turning at 10°/s, ATTITUDE at 10 Hz; the sample at 1.0 s reads 60° off.
+        let mut jumps = Vec::new();
+        for k in 0..20 {
+            let t = k as f64 * 0.1;
+            let yaw = deg(10.0 * t) + if k == 10 { deg(60.0) } else { 0.0 };
+            if let Some(j) = g.on_attitude(t, yaw, deg(10.0), 0.6) {
+                jumps.push(j);
+                g.on_jump(j, true);
+            }
+        }
+        assert_eq!(jumps.len(), 2);
+        assert!((jumps[0] - deg(60.0)).abs() < 1e-9 && (jumps[1] + deg(60.0)).abs() < 1e-9);
+        // Undone: nothing left to judge, no correction.
+        assert!(g.judging.is_none() && g.correction_rad == 0.0);
+        assert_eq!(g.reference(0.85, 0.0, 0.0).0, Some(0.0));
+        for t in [0.95, 1.0, 1.05, 1.6] {
+            assert_eq!(g.reference(t, 0.0, 0.0).0, None, "{t}");
+        }
+        assert!(g.reference(1.75, 0.3, 0.3).0.is_some());
+    }
+
+    #[test]
+    fn given_a_lasting_step_the_magnetometer_decides_whether_it_is_followed() {
+        let deg = f64::to_radians;
+        for (model_agrees_with_new_yaw, followed) in [(false, false), (true, true)] {
+            let mut g = ReferenceGuard::default();
+            g.on_attitude(0.0, deg(30.0), 0.0, 0.6);
+            let jump = g.on_attitude(0.1, deg(120.0), 0.0, 0.6).unwrap();
+            g.on_jump(jump, true);
+            let predicted = if model_agrees_with_new_yaw { deg(120.0) } else { deg(30.0) };
+            let mut verdict = None;
+            for k in 0..ReferenceGuard::VOTES {
+                let (r, v) = g.reference(1.0 + k as f64 * 0.1, deg(120.0), predicted);
+                assert_eq!(r, None);
+                verdict = verdict.or(v);
+            }
+            let (step, f) = verdict.unwrap();
+            assert!((step - deg(90.0)).abs() < 1e-9);
+            assert_eq!(f, followed);
+            let r = g.reference(5.0, deg(120.0), predicted).0.unwrap();
+            let want = if followed { deg(120.0) } else { deg(30.0) };
+            assert!((r - want).abs() < 1e-9, "{}", r.to_degrees());
+        }
+    }
+
+    #[test]
+    fn a_field_near_zero_or_far_beyond_the_earths_is_no_compass_reading() {
+        let earth = Some([200.0, 0.0, 400.0]);
+        assert!(field_is_plausible(450.0, earth));
+        assert!(field_is_plausible(200.0, earth));
+        assert!(!field_is_plausible(3.0, earth));
+        assert!(!field_is_plausible(5000.0, earth));
+        assert!(!field_is_plausible(f64::NAN, earth));
+        assert!(field_is_plausible(450.0, None));
+        assert!(!field_is_plausible(5.0, None));
     }
 
     #[test]

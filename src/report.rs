@@ -148,6 +148,25 @@ impl Report {
             self.time_to_ready_s
                 .map_or("never".to_string(), |t| format!("{t:.1} s"))
         );
+        let c = &self.counters;
+        let refused = c.attitude_jumps
+            + c.mag_skipped_implausible_field
+            + c.gps_position_jumps
+            + c.reference_steps_followed
+            + c.reference_steps_ignored;
+        if refused > 0 {
+            s += &format!(
+                "  training gate: {} attitude jumps ({} samples not trained on, lasting steps followed {} / taken out {}), \
+                 {} implausible fields, {} GPS position jumps ({} samples not trained on)\n",
+                c.attitude_jumps,
+                c.training_skipped_attitude_jump,
+                c.reference_steps_followed,
+                c.reference_steps_ignored,
+                c.mag_skipped_implausible_field,
+                c.gps_position_jumps,
+                c.training_skipped_gps_jump,
+            );
+        }
         s += &format!("  heading error against {} (RMS / max):\n", self.truth);
         s += &format!(
             "    with GPS     raw {} / {}   compensated {} / {}   (n = {})\n",

@@ -36,7 +36,12 @@ pub struct AttitudeSample {
     pub roll_rad: f64,
     pub pitch_rad: f64,
     pub yaw_rad: f64,
+    /// Body z rate (ATTITUDE.yawspeed).
     pub yaw_rate_rad_s: f64,
+    /// Rate of change of the yaw angle itself, from the body rates:
+    /// ψ̇ = (q sin φ + r cos φ) / cos θ. NaN within 6° of ±90° pitch, where
+    /// yaw is not defined.
+    pub euler_yaw_rate_rad_s: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -188,6 +193,12 @@ pub fn from_mavlink(header: &MavHeader, msg: &MavMessage) -> Option<Telemetry> {
             pitch_rad: m.pitch as f64,
             yaw_rad: m.yaw as f64,
             yaw_rate_rad_s: m.yawspeed as f64,
+            euler_yaw_rate_rad_s: euler_yaw_rate(
+                m.roll as f64,
+                m.pitch as f64,
+                m.pitchspeed as f64,
+                m.yawspeed as f64,
+            ),
         }),
         MavMessage::GPS_RAW_INT(m) => Telemetry::Gps(GpsReport {
             boot_s: boot_from_us(m.time_usec),
@@ -218,6 +229,15 @@ pub fn from_mavlink(header: &MavHeader, msg: &MavMessage) -> Option<Telemetry> {
         _ => return None,
     };
     Some(t)
+}
+
+/// ψ̇ from roll, pitch and the body rates q, r (ZYX Euler kinematics).
+fn euler_yaw_rate(roll: f64, pitch: f64, q: f64, r: f64) -> f64 {
+    let c = pitch.cos();
+    if c.abs() < 0.1 {
+        return f64::NAN;
+    }
+    (q * roll.sin() + r * roll.cos()) / c
 }
 
 fn fix_type_number(f: GpsFixType) -> u8 {
