@@ -32,7 +32,9 @@ fn tlog_regressions() {
 
 #[test]
 fn core_regressions() {
-    run_all("core", harness::core);
+    run_all("core", |b| {
+        harness::core(b);
+    });
 }
 
 #[test]
@@ -50,10 +52,16 @@ fn the_harnesses_pass_on_good_input() {
     let slice = &log[..60_000];
     harness::tlog(&[]);
     harness::tlog(slice);
-    harness::core(&[]);
+    assert_eq!(harness::core(&[]), 0);
     let mut input = (slice.len() as u16).to_be_bytes().to_vec();
     input.extend_from_slice(slice);
-    harness::core(&input);
+    // No choices: the first model (raw), heading only in outages: none here.
+    assert_eq!(harness::core(&input), 0);
+    // Choices: the paper model, send always, ready at once, no wavelet, no
+    // forced outage: headings go out, and each is checked.
+    let mut ready = input.clone();
+    ready.extend_from_slice(&[1, 1, 1, 0, 0]);
+    assert!(harness::core(&ready) > 100, "{}", harness::core(&ready));
     input.extend_from_slice(&[7, 1, 1, 0, 3, 9, 4, 2, 2, 5, 0xff, 6, 1]);
     harness::core(&input);
     harness::config(b"");

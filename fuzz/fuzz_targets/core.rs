@@ -4,4 +4,6 @@
 #[path = "../../tests/harness/mod.rs"]
 mod harness;
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| harness::core(data));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| {
+    harness::core(data);
+});

@@ -128,8 +128,8 @@ const MAX_STEPS: usize = 20_000;
 /// one of the kinds the bridge reads, with arbitrary fields, from the
 /// autopilot or from someone else. Whatever comes in, every heading sent is
 /// finite and on the circle with a finite positive variance, and the saved
-/// state serialises and restores.
-pub fn core(data: &[u8]) {
+/// state serialises and restores. Returns how many headings were sent.
+pub fn core(data: &[u8]) -> usize {
     let (base, choices) = split_input(data);
     let mut u = Unstructured::new(choices);
     let cfg = fuzz_config(&mut u);
@@ -145,6 +145,7 @@ pub fn core(data: &[u8]) {
     let mut last: Option<(u64, MavHeader, MavMessage)> = None;
     let mut recv_shift: i64 = 0;
     let mut boot_shift_us: i64 = 0;
+    let mut sent = 0;
     for _ in 0..MAX_STEPS {
         if next >= base.len() && u.is_empty() && held.is_none() {
             break;
@@ -190,7 +191,7 @@ pub fn core(data: &[u8]) {
                 next += 1;
                 match (m, held.take()) {
                     (Some(m), Some(h)) => {
-                        feed(&mut bridge, &m, recv_shift, boot_shift_us, &mut out);
+                        sent += feed(&mut bridge, &m, recv_shift, boot_shift_us, &mut out);
                         Some(h)
                     }
                     (m, h) => m.or(h),
@@ -198,7 +199,7 @@ pub fn core(data: &[u8]) {
             }
         };
         if let Some(m) = item {
-            feed(&mut bridge, &m, recv_shift, boot_shift_us, &mut out);
+            sent += feed(&mut bridge, &m, recv_shift, boot_shift_us, &mut out);
             last = Some(m);
         }
     }
@@ -214,6 +215,7 @@ pub fn core(data: &[u8]) {
     if let Err(e) = Bridge::restore(&cfg, back) {
         panic!("the saved state does not restore: {e}");
     }
+    sent
 }
 
 fn split_input(data: &[u8]) -> (Vec<(u64, MavHeader, MavMessage)>, &[u8]) {
@@ -237,13 +239,15 @@ fn feed(
     recv_shift: i64,
     boot_shift_us: i64,
     out: &mut Vec<Outgoing>,
-) {
+) -> usize {
     let recv = m.0.saturating_add_signed(recv_shift);
     let mut msg = m.2.clone();
     shift_boot_time(&mut msg, boot_shift_us);
     bridge.handle(recv, &m.1, &msg, out, &mut NoObserver);
     check_sent(out);
+    let n = out.len();
     out.clear();
+    n
 }
 
 /// Every heading sent is one an autopilot can take.
