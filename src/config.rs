@@ -239,6 +239,8 @@ pub struct LinkConfig {
     pub timeout_s: f64,
     /// Stream rates asked of the autopilot.
     pub rates_hz: RatesConfig,
+    /// MAVLink 2 message signing.
+    pub signing: SigningConfig,
 }
 
 impl Default for LinkConfig {
@@ -247,8 +249,23 @@ impl Default for LinkConfig {
             connect: "udpin:0.0.0.0:14550".into(),
             timeout_s: 3.0,
             rates_hz: RatesConfig::default(),
+            signing: SigningConfig::default(),
         }
     }
+}
+
+/// MAVLink 2 message signing on the link (`[link.signing]`).
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SigningConfig {
+    /// The secret: a file holding 64 hex digits (the 32-byte key) or a
+    /// passphrase whose SHA-256 is the key (MAVProxy's `signing setup`).
+    /// Unset: nothing is signed and nothing is checked.
+    pub key_file: Option<PathBuf>,
+    /// The link id put in every signature we send.
+    pub link_id: u8,
+    /// Drop every packet that is not signed with the key (counted).
+    pub require: bool,
 }
 
 /// Rates (Hz) requested with MAV_CMD_SET_MESSAGE_INTERVAL.
@@ -422,7 +439,14 @@ impl Config {
             0.1,
             100.0,
         )?;
-        check_range("state.save_every_s", self.state.save_every_s, 1.0, 86_400.0)?;
+        if l.signing.require && l.signing.key_file.is_none() {
+            return Err(ConfigError::new(
+                "link.signing.require",
+                "true",
+                "needs link.signing.key_file (the secret to check signatures with)",
+            ));
+        }
+        check_range("state.save_every_s", self.state.save_every_s, 0.1, 86_400.0)?;
         Ok(())
     }
 }

@@ -8,6 +8,7 @@
 //! the whole program against a stand-in autopilot ([`standin`]).
 
 pub mod citizen;
+pub mod signing;
 pub mod standin;
 
 use std::future::Future;
@@ -17,7 +18,9 @@ use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::{MavCmd, MavMessage};
 use mavlink::error::{MessageReadError, MessageWriteError};
-use mavlink::{AsyncConnection, AsyncMavConnection, ConnectionAddress, MavHeader, Message};
+use mavlink::{
+    AsyncConnection, AsyncMavConnection, ConnectionAddress, MAVLinkMessageRaw, MavHeader, Message,
+};
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
 use tokio::time::Instant;
@@ -27,6 +30,7 @@ use crate::config::Config;
 use crate::gps::GpsState;
 use crate::state::{StateError, StateStore};
 use citizen::{RateMonitor, SourceSwitch, StreamRequests};
+use signing::{LinkSigning, SigningError, Verdict};
 
 /// What `run` could not start with.
 #[derive(Debug, thiserror::Error)]
@@ -39,6 +43,8 @@ pub enum LiveError {
     LinkTask,
     #[error("state.dir {0}")]
     State(#[from] StateError),
+    #[error(transparent)]
+    Signing(#[from] SigningError),
 }
 
 /// What a run did, for the demo and the tests.
@@ -70,6 +76,11 @@ pub struct LinkCounters {
     pub reconnects: u64,
     /// Times the autopilot went silent for `link.timeout_s`.
     pub silences: u64,
+    /// Packets dropped unread because they were not signed (`link.signing.require`).
+    pub unsigned_dropped: u64,
+    /// Packets dropped unread because their signature did not verify (another
+    /// key, or a timestamp already seen: a replay).
+    pub bad_signature_dropped: u64,
 }
 
 /// Wall clock: UNIX µs at the start plus tokio's monotonic time since, so that
@@ -110,6 +121,8 @@ enum Inbound {
         msg: MavMessage,
     },
     Malformed,
+    /// Dropped by the signature check.
+    Rejected(Verdict),
     Down(String),
     Up,
 }
@@ -168,6 +181,8 @@ pub struct LiveCore {
     pub source: SourceSwitch,
     pub link: LinkCounters,
     sequence: u8,
+    /// When packets dropped by the signature check were last reported (wall s).
+    rejected_reported_s: Option<f64>,
 }
 
 impl LiveCore {
@@ -188,6 +203,7 @@ impl LiveCore {
             source: SourceSwitch::default(),
             link: LinkCounters::default(),
             sequence: 0,
+            rejected_reported_s: None,
         }
     }
 
@@ -328,6 +344,27 @@ impl LiveCore {
         }
     }
 
+    /// A packet the signature check dropped: counted, and reported at most
+    /// once a minute (a spoofer must not flood the log).
+    pub fn on_rejected(&mut self, wall_s: f64, verdict: Verdict) {
+        match verdict {
+            Verdict::Accept => return,
+            Verdict::Unsigned => self.link.unsigned_dropped += 1,
+            Verdict::BadSignature => self.link.bad_signature_dropped += 1,
+        }
+        if self
+            .rejected_reported_s
+            .is_none_or(|t| wall_s - t >= FAULT_REPORT_EVERY_S)
+        {
+            self.rejected_reported_s = Some(wall_s);
+            tracing::warn!(
+                "dropping packets that fail the signature check: {} unsigned, {} badly signed so far",
+                self.link.unsigned_dropped,
+                self.link.bad_signature_dropped
+            );
+        }
+    }
+
     pub fn on_link_down(&mut self, why: &str) {
         tracing::warn!("link failed: {why}: reconnecting");
         self.link_state = LinkState::Down;
@@ -353,6 +390,8 @@ impl LiveCore {
             sent: c.sent,
             received: self.link.received,
             malformed: self.link.malformed,
+            unsigned_dropped: self.link.unsigned_dropped,
+            bad_signature_dropped: self.link.bad_signature_dropped,
             source_set: self.source.confirmed,
             rates_hz: self.rates.measured_hz,
         }
@@ -482,6 +521,9 @@ pub struct Status {
     pub sent: u64,
     pub received: u64,
     pub malformed: u64,
+    /// Packets dropped by the signature check (see [`LinkCounters`]).
+    pub unsigned_dropped: u64,
+    pub bad_signature_dropped: u64,
     pub source_set: Option<u8>,
     /// Measured RAW_IMU, ATTITUDE, GPS_RAW_INT, SYS_STATUS rates, Hz.
     pub rates_hz: [Option<f64>; 4],
@@ -520,7 +562,15 @@ const BACKOFF_MIN: Duration = Duration::from_millis(250);
 const BACKOFF_MAX: Duration = Duration::from_secs(5);
 
 /// Receives until the transport fails; returns why.
-async fn read_loop(conn: Arc<Conn>, clock: Clock, tx: mpsc::Sender<Inbound>) -> String {
+async fn read_loop(
+    conn: Arc<Conn>,
+    clock: Clock,
+    tx: mpsc::Sender<Inbound>,
+    signing: Option<Arc<LinkSigning>>,
+) -> String {
+    if let Some(s) = signing {
+        return read_loop_signed(conn, clock, tx, &s).await;
+    }
     loop {
         // `try_recv` (not `recv`) so decode errors come back to be counted.
         let item = match conn.try_recv().await {
@@ -543,10 +593,68 @@ async fn read_loop(conn: Arc<Conn>, clock: Clock, tx: mpsc::Sender<Inbound>) -> 
     }
 }
 
+/// [`read_loop`] with the signature check: raw packets, checked before they
+/// are decoded. (The crate frames raw packets of known ids only, so what the
+/// other loop counts as malformed is skipped here without a count.)
+async fn read_loop_signed(
+    conn: Arc<Conn>,
+    clock: Clock,
+    tx: mpsc::Sender<Inbound>,
+    signing: &LinkSigning,
+) -> String {
+    loop {
+        let raw = match conn.recv_raw().await {
+            Ok(raw) => raw,
+            Err(MessageReadError::Parse(_)) => continue,
+            Err(MessageReadError::Io(e)) => match e.kind() {
+                std::io::ErrorKind::Interrupted
+                | std::io::ErrorKind::WouldBlock
+                | std::io::ErrorKind::TimedOut => continue,
+                _ => return e.to_string(),
+            },
+        };
+        let item = match signing.check(&raw) {
+            Verdict::Accept => {
+                let version = match raw {
+                    MAVLinkMessageRaw::V1(_) => mavlink::MavlinkVersion::V1,
+                    MAVLinkMessageRaw::V2(_) => mavlink::MavlinkVersion::V2,
+                };
+                match MavMessage::parse(version, raw.message_id(), raw.payload()) {
+                    Ok(msg) => Inbound::Message {
+                        recv_us: clock.now_us(),
+                        header: MavHeader {
+                            system_id: raw.system_id(),
+                            component_id: raw.component_id(),
+                            sequence: raw.sequence(),
+                        },
+                        msg,
+                    },
+                    Err(_) => Inbound::Malformed,
+                }
+            }
+            v => Inbound::Rejected(v),
+        };
+        if tx.send(item).await.is_err() {
+            return "core stopped".into();
+        }
+    }
+}
+
 /// Sends until the transport fails; returns why.
-async fn write_loop(conn: &Conn, rx: &mut mpsc::Receiver<Outgoing>) -> String {
+async fn write_loop(
+    conn: &Conn,
+    rx: &mut mpsc::Receiver<Outgoing>,
+    signing: Option<&LinkSigning>,
+) -> String {
     while let Some(o) = rx.recv().await {
-        match conn.send(&o.header, &o.msg).await {
+        let sent = match signing {
+            Some(s) => {
+                conn.send_raw(&MAVLinkMessageRaw::V2(s.sign(o.header, &o.msg)))
+                    .await
+            }
+            None => conn.send(&o.header, &o.msg).await,
+        };
+        match sent {
             Ok(_) => {}
             Err(MessageWriteError::Io(e)) => return e.to_string(),
             Err(e) => tracing::warn!("cannot encode {}: {e}", o.msg.message_name()),
@@ -563,6 +671,7 @@ async fn drive_link(
     clock: Clock,
     tx: mpsc::Sender<Inbound>,
     mut rx: mpsc::Receiver<Outgoing>,
+    signing: Option<Arc<LinkSigning>>,
 ) {
     let mut conn = Some(first);
     let mut backoff = BACKOFF_MIN;
@@ -588,10 +697,15 @@ async fn drive_link(
         };
         let c = Arc::new(c);
         let opened = Instant::now();
-        let mut reader = TaskGuard(tokio::spawn(read_loop(c.clone(), clock, tx.clone())));
+        let mut reader = TaskGuard(tokio::spawn(read_loop(
+            c.clone(),
+            clock,
+            tx.clone(),
+            signing.clone(),
+        )));
         let why = tokio::select! {
             r = &mut reader.0 => r.unwrap_or_else(|e| e.to_string()),
-            w = write_loop(&c, &mut rx) => w,
+            w = write_loop(&c, &mut rx, signing.as_deref()) => w,
         };
         drop(reader);
         if tx.is_closed() {
@@ -606,6 +720,10 @@ async fn drive_link(
     }
 }
 
+/// A fault that persists (packets failing the signature check, a state dir
+/// that cannot be written) is reported at most this often, seconds.
+pub const FAULT_REPORT_EVERY_S: f64 = 60.0;
+
 /// How often the link timeout, command retries and rates are looked at.
 const TICK: Duration = Duration::from_millis(100);
 /// The status line's period.
@@ -614,8 +732,9 @@ pub const STATUS_EVERY: Duration = Duration::from_secs(10);
 /// Runs the live bridge on the link `url` until `shutdown` completes.
 ///
 /// # Errors
-/// The URL does not parse, or the link cannot be opened at the start (a
-/// serial device that does not exist, a port in use). Later failures of the
+/// The URL does not parse, the link cannot be opened at the start (a
+/// serial device that does not exist, a port in use), or the signing key
+/// file cannot be read. Later failures of the
 /// link are reconnected, never returned.
 pub async fn run(
     cfg: Config,
@@ -626,6 +745,18 @@ pub async fn run(
         url: url.to_owned(),
         source,
     })?;
+    let signing = LinkSigning::from_settings(&cfg.link.signing)?.map(Arc::new);
+    if signing.is_some() {
+        tracing::info!(
+            "MAVLink 2 signing on (link id {}); unsigned packets {}",
+            cfg.link.signing.link_id,
+            if cfg.link.signing.require {
+                "dropped"
+            } else {
+                "accepted"
+            }
+        );
+    }
     let first = connect(url).await.map_err(|source| LiveError::Connect {
         url: url.to_owned(),
         source,
@@ -640,6 +771,7 @@ pub async fn run(
         clock,
         in_tx,
         out_rx,
+        signing,
     )));
 
     let mut saver = match &cfg.state.dir {
@@ -675,6 +807,7 @@ pub async fn run(
                     core.on_message(clock.wall_s(), recv_us, &header, &msg);
                 }
                 Some(Inbound::Malformed) => core.link.malformed += 1,
+                Some(Inbound::Rejected(v)) => core.on_rejected(clock.wall_s(), v),
                 Some(Inbound::Down(why)) => core.on_link_down(&why),
                 Some(Inbound::Up) => core.on_link_up(),
                 None => return Err(LiveError::LinkTask),
@@ -711,7 +844,7 @@ pub async fn run(
 fn report_status(core: &LiveCore, cfg: &Config) {
     let s = core.status();
     tracing::info!(
-        "status: link {}, GPS {}, trained {} samples, innovation RMS {}, {}, {} headings sent, {} received ({} malformed)",
+        "status: link {}, GPS {}, trained {} samples, innovation RMS {}, {}, {} headings sent, {} received ({} malformed, {} unsigned and {} badly signed dropped)",
         s.link,
         s.gps,
         s.training_samples,
@@ -723,7 +856,9 @@ fn report_status(core: &LiveCore, cfg: &Config) {
         },
         s.sent,
         s.received,
-        s.malformed
+        s.malformed,
+        s.unsigned_dropped,
+        s.bad_signature_dropped
     );
     if let Some(p) = &cfg.state.status_file {
         // A few hundred bytes every 10 s: blocking the runtime for it is cheaper than a thread.

@@ -20,6 +20,7 @@ use tokio::time::Instant;
 
 use crate::angle;
 use crate::heading;
+use crate::live::signing::LinkSigning;
 use crate::report::ErrorStats;
 use crate::tlog::{Frame, TlogDecoder};
 
@@ -40,6 +41,28 @@ pub struct StandinOptions {
     /// Send a datagram of garbage (random bytes with MAVLink start markers,
     /// and a packet of an unknown message id) after every this many records.
     pub garbage_every: Option<usize>,
+    /// MAVLink 2 signing: every record played and every reply is re-encoded
+    /// and signed with this key and link id, and the bridge's packets are
+    /// checked against the key (counted in the report).
+    pub signing: Option<([u8; 32], u8)>,
+    /// A second peer on the same link.
+    pub spoofer: Option<Spoofer>,
+}
+
+/// A second peer that sends, from its own socket, a poisoned copy of every
+/// HEARTBEAT, RAW_IMU, ATTITUDE and GPS_RAW_INT played, under its own ids:
+/// the field turned by 180°, the yaw by 90°, the GPS health inverted (no fix
+/// while the autopilot has one, RTK fixed while it has none). It also
+/// answers every command the bridge sends with an ACCEPTED ack, before the
+/// autopilot does (or does not). Believed, any of this would show in the
+/// headings, the outage detection or the command retries.
+#[derive(Debug, Clone)]
+pub struct Spoofer {
+    pub system_id: u8,
+    pub component_id: u8,
+    /// Sign the spoofed packets with this key and link id (a wrong key, or
+    /// the right one for a control); `None` sends them unsigned.
+    pub signing: Option<([u8; 32], u8)>,
 }
 
 impl Default for StandinOptions {
@@ -52,6 +75,8 @@ impl Default for StandinOptions {
             linger: Duration::from_millis(300),
             silence: None,
             garbage_every: None,
+            signing: None,
+            spoofer: None,
         }
     }
 }
@@ -93,6 +118,12 @@ pub struct StandinReport {
     pub autopilot_outage: ErrorStats,
     pub undecodable: u64,
     pub garbage_sent: u64,
+    /// With `signing`: packets from the bridge whose signature verifies
+    /// against the key, and those that are unsigned or do not.
+    pub signed_ok: u64,
+    pub not_signed_ok: u64,
+    /// Packets the spoofer sent.
+    pub spoofed_sent: u64,
 }
 
 impl StandinReport {
@@ -148,7 +179,20 @@ impl Standin {
     /// # Errors
     /// The socket failed, or the bridge sent nothing within `wait_for_bridge`.
     pub async fn play(self, opts: &StandinOptions) -> std::io::Result<StandinReport> {
-        let mut st = State::default();
+        let mut st = State {
+            signer: opts.signing.map(|(k, l)| LinkSigning::new(k, l, false)),
+            key: opts.signing.map(|(k, _)| k),
+            ..Default::default()
+        };
+        let spoofer = match &opts.spoofer {
+            Some(sp) => Some(SpoofPeer {
+                socket: UdpSocket::bind("127.0.0.1:0").await?,
+                ids: (sp.system_id, sp.component_id),
+                signer: sp.signing.map(|(k, l)| LinkSigning::new(k, l, false)),
+            }),
+            None => None,
+        };
+        st.spoofer = spoofer;
         let mut buf = [0u8; 2048];
         let peer = match tokio::time::timeout(opts.wait_for_bridge, self.socket.recv_from(&mut buf))
             .await
@@ -188,7 +232,8 @@ impl Standin {
                 }
                 st.log_s = log_s;
                 st.on_played(t, &frame);
-                self.socket.send_to(frame.as_bytes(), peer).await?;
+                self.socket.send_to(&st.wire(&frame), peer).await?;
+                st.spoof(&frame, peer).await?;
                 if opts.garbage_every.is_some_and(|n| n > 0 && i % n == 0) {
                     self.socket.send_to(&garbage(i as u64), peer).await?;
                     st.report.garbage_sent += 1;
@@ -220,9 +265,78 @@ impl Standin {
     }
 }
 
+/// The spoofer's own socket and ids.
+struct SpoofPeer {
+    socket: UdpSocket,
+    ids: (u8, u8),
+    signer: Option<LinkSigning>,
+}
+
+impl SpoofPeer {
+    async fn send(&self, msg: &MavMessage, to: SocketAddr) -> std::io::Result<()> {
+        let header = MavHeader {
+            system_id: u32::from(self.ids.0),
+            component_id: self.ids.1,
+            sequence: 0,
+        };
+        self.socket
+            .send_to(&encode(self.signer.as_ref(), header, msg), to)
+            .await?;
+        Ok(())
+    }
+}
+
+/// `msg` as a MAVLink 2 packet, signed when a signer is given.
+fn encode(signer: Option<&LinkSigning>, header: MavHeader, msg: &MavMessage) -> Vec<u8> {
+    match signer {
+        Some(s) => s.sign(header, msg).raw_bytes().to_vec(),
+        None => Frame::encode(MavlinkVersion::V2, header, msg)
+            .as_bytes()
+            .to_vec(),
+    }
+}
+
+/// The spoofer's version of a record: the same message, poisoned.
+fn poisoned(msg: MavMessage) -> Option<MavMessage> {
+    Some(match msg {
+        MavMessage::HEARTBEAT(h) => MavMessage::HEARTBEAT(h),
+        MavMessage::ATTITUDE(mut a) => {
+            a.yaw = angle::wrap_pi(f64::from(a.yaw) + std::f64::consts::FRAC_PI_2) as f32;
+            MavMessage::ATTITUDE(a)
+        }
+        MavMessage::RAW_IMU(mut m) => {
+            m.xmag = m.xmag.saturating_neg();
+            m.ymag = m.ymag.saturating_neg();
+            MavMessage::RAW_IMU(m)
+        }
+        MavMessage::GPS_RAW_INT(mut g) => {
+            use mavlink::dialects::ardupilotmega::GpsFixType;
+            let healthy = g.fix_type as u8 >= 3;
+            if healthy {
+                g.fix_type = GpsFixType::GPS_FIX_TYPE_NO_FIX;
+            } else {
+                g.fix_type = GpsFixType::GPS_FIX_TYPE_RTK_FIXED;
+                g.satellites_visible = 20;
+                g.eph = 60;
+                g.h_acc = 100;
+                g.vel_acc = 50;
+                g.lat = 473_977_418;
+                g.lon = 85_455_939;
+            }
+            MavMessage::GPS_RAW_INT(g)
+        }
+        _ => return None,
+    })
+}
+
 #[derive(Default)]
 struct State {
     report: StandinReport,
+    /// Signs what the autopilot sends (`StandinOptions::signing`).
+    signer: Option<LinkSigning>,
+    /// The key the bridge's signatures are checked against.
+    key: Option<[u8; 32]>,
+    spoofer: Option<SpoofPeer>,
     log_s: f64,
     /// The autopilot's ids, from the log's first HEARTBEAT.
     autopilot: Option<(u8, u8)>,
@@ -236,6 +350,26 @@ struct State {
 }
 
 impl State {
+    /// The bytes to send for a record: as recorded, or re-encoded and signed.
+    fn wire(&self, frame: &Frame) -> Vec<u8> {
+        match (&self.signer, frame.parse()) {
+            (Some(s), Ok(msg)) => encode(Some(s), frame.header(), &msg),
+            _ => frame.as_bytes().to_vec(),
+        }
+    }
+
+    /// The spoofer's copy of a record, if it sends one.
+    async fn spoof(&mut self, frame: &Frame, to: SocketAddr) -> std::io::Result<()> {
+        let (Some(sp), Ok(msg)) = (&self.spoofer, frame.parse()) else {
+            return Ok(());
+        };
+        if let Some(m) = poisoned(msg) {
+            sp.send(&m, to).await?;
+            self.report.spoofed_sent += 1;
+        }
+        Ok(())
+    }
+
     fn on_played(&mut self, t_us: u64, frame: &Frame) {
         let Ok(msg) = frame.parse() else {
             return;
@@ -320,6 +454,13 @@ impl State {
         d.push(&framed);
         d.finish();
         while let Some(r) = d.next_record() {
+            if let Some(key) = &self.key {
+                if signature_verifies(key, r.frame.as_bytes()) {
+                    self.report.signed_ok += 1;
+                } else {
+                    self.report.not_signed_ok += 1;
+                }
+            }
             match r.frame.parse() {
                 Ok(msg) => {
                     self.on_reply(r.frame.header(), msg, socket, from, opts)
@@ -348,6 +489,19 @@ impl State {
                 target_component: h.component_id,
             })
         };
+        if let (MavMessage::COMMAND_LONG(c), Some(sp)) = (&msg, &self.spoofer) {
+            let fake = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                command: c.command,
+                result: MavResult::MAV_RESULT_ACCEPTED,
+                progress: 0,
+                result_param2: 0,
+                target_system: h.system_id as u8,
+                target_component: h.component_id,
+            });
+            if sp.send(&fake, from).await.is_ok() {
+                self.report.spoofed_sent += 1;
+            }
+        }
         let reply = match msg {
             MavMessage::HEARTBEAT(hb) => {
                 self.report.heartbeats.push((
@@ -396,9 +550,9 @@ impl State {
                 component_id: comp,
                 sequence: 0,
             };
-            let f = Frame::encode(MavlinkVersion::V2, header, &m);
+            let f = encode(self.signer.as_ref(), header, &m);
             // A lost ACK is what the bridge's retries are for.
-            let _ = socket.send_to(f.as_bytes(), from).await;
+            let _ = socket.send_to(&f, from).await;
         }
     }
 
@@ -422,6 +576,25 @@ impl State {
             };
         }
     }
+}
+
+/// Checks a packet's signature the way the MAVLink 2 specification defines it,
+/// independently of the `mavlink` crate: the first 6 bytes of
+/// SHA-256(key ‖ the packet up to and including the timestamp) are the last 6.
+fn signature_verifies(key: &[u8; 32], packet: &[u8]) -> bool {
+    use sha2::{Digest, Sha256};
+    let signed = packet.first() == Some(&crate::tlog::STX_V2)
+        && packet
+            .get(2)
+            .is_some_and(|f| f & crate::tlog::IFLAG_SIGNED != 0);
+    if !signed || packet.len() < 10 + 2 + 13 {
+        return false;
+    }
+    let (body, sig) = packet.split_at(packet.len() - 6);
+    let mut h = Sha256::new();
+    h.update(key);
+    h.update(body);
+    h.finalize()[..6] == *sig
 }
 
 /// The length of the MAVLink packet at the start of `b`, if it starts with one.
