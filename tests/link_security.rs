@@ -171,7 +171,7 @@ async fn a_spoofer_with_other_ids_changes_nothing_and_would_if_believed() {
         &control.1,
     );
     assert!(
-        k.1 < c.1 / 2 || !(k.2 < 10.0),
+        k.1 < c.1 / 2 || k.2.is_nan() || k.2 >= 10.0,
         "believed, the spoofer must change the output: {k:?} vs {c:?}"
     );
 }

@@ -121,7 +121,10 @@ impl Hybrid {
     ///
     /// # Errors
     /// A stage is invalid, of another kind or built with other settings.
-    pub fn restore(cfg: &CompensatorConfig, saved: HybridState) -> Result<Hybrid, RestoreError> {
+    pub fn restore(
+        cfg: &CompensatorConfig,
+        saved: HybridState,
+    ) -> Result<Hybrid, RestoreError> {
         if !saved.field.is_valid() {
             return Err(RestoreError::Invalid("hybrid"));
         }

@@ -141,9 +141,7 @@ pub fn restore(
         }
         (ModelKind::Field, ModelState::Field(m)) if m.config() == &cfg.field => Ok(Box::new(m)),
         (ModelKind::Field, ModelState::Field(_)) => Err(RestoreError::OtherSettings("field")),
-        (ModelKind::Hybrid, ModelState::Hybrid(h)) => {
-            Ok(Box::new(hybrid::Hybrid::restore(cfg, h)?))
-        }
+        (ModelKind::Hybrid, ModelState::Hybrid(h)) => Ok(Box::new(hybrid::Hybrid::restore(cfg, h)?)),
         (kind, saved) => Err(RestoreError::OtherModel {
             saved: saved.name(),
             configured: build(&crate::config::CompensatorConfig {
@@ -208,10 +206,7 @@ mod tests {
             let json = serde_json::to_string(&c.save()).unwrap();
             let back: ModelState = serde_json::from_str(&json).unwrap();
             assert_eq!(back.name(), c.name());
-            assert!(
-                json.contains(&format!("\"model\":\"{}\"", c.name())),
-                "{json:.80}"
-            );
+            assert!(json.contains(&format!("\"model\":\"{}\"", c.name())), "{json:.80}");
             let restored = restore(&cfg, back.clone()).unwrap();
             assert_eq!(restored.predict(&x), c.predict(&x), "{}", c.name());
             let other = *ModelKind::ALL.iter().find(|k| **k != kind).unwrap();
