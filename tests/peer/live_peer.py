@@ -8,9 +8,17 @@ back against the log's SIMSTATE truth: heartbeats from component 197 of type
 >= 8 Hz of log time through the outage with RMS <= 1.5 deg, source set 2
 within 2 s of the outage's start and set 1 after it, exit 0 on SIGTERM.
 
-usage: live_peer.py MAGBRIDGE LOG.tlog [SPEED]
+With --sign PASSPHRASE the bridge is given the passphrase as its
+link.signing.key_file with require = true, the peer signs everything it sends
+with SHA-256(PASSPHRASE) (MAVProxy's `signing setup`) and checks that every
+packet that comes back carries a good signature. With --unsigned PASSPHRASE
+the bridge requires signing but the peer does not sign: the bridge must hear
+nothing (no stream requests, no heading) while its signed heartbeats go on.
+
+usage: live_peer.py MAGBRIDGE LOG.tlog [SPEED] [--sign PASSPHRASE | --unsigned PASSPHRASE]
 """
 
+import hashlib
 import math
 import os
 import signal
@@ -28,15 +36,39 @@ def wrap(a):
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
+def setup_signing(mav, key, sign_outgoing):
+    """What mavutil's setup_signing does, on a bare MAVLink object; unsigned
+    packets are refused (they come out as BAD_DATA)."""
+    mav.signing.secret_key = key
+    mav.signing.sign_outgoing = sign_outgoing
+    mav.signing.allow_unsigned_callback = lambda _mav, _msg_id: False
+    mav.signing.link_id = 1
+    mav.signing.timestamp = int((time.time() - 1420070400) * 100 * 1000)
+
+
 def main():
-    binary, log = sys.argv[1], sys.argv[2]
-    speed = float(sys.argv[3]) if len(sys.argv) > 3 else 10.0
+    args = sys.argv[1:]
+    mode, passphrase = None, None
+    for flag in ("--sign", "--unsigned"):
+        if flag in args:
+            i = args.index(flag)
+            mode, passphrase = flag[2:], args[i + 1]
+            del args[i:i + 2]
+    binary, log = args[0], args[1]
+    speed = float(args[2]) if len(args) > 2 else 10.0
+    key = hashlib.sha256(passphrase.encode("ascii")).digest() if passphrase else None
 
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     cfg = tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False)
     cfg.write("[output]\nswitch_source_set = true\n")
+    key_file = None
+    if key is not None:
+        key_file = tempfile.NamedTemporaryFile("w", suffix=".key", delete=False)
+        key_file.write(passphrase + "\n")
+        key_file.close()
+        cfg.write(f"[link.signing]\nkey_file = \"{key_file.name}\"\nlink_id = 7\nrequire = true\n")
     cfg.close()
     child = subprocess.Popen(
         [binary, "run", "--config", cfg.name, "--connect", f"udpout:127.0.0.1:{port}"],
@@ -50,12 +82,20 @@ def main():
         parser = apm.MAVLink(None, srcSystem=1, srcComponent=1)
         parser.robust_parsing = True
         ours = apm.MAVLink(None, srcSystem=1, srcComponent=1)
-        got = {"hb": [], "interval": [], "sets": [], "vpe": []}
+        if key is not None:
+            setup_signing(parser, key, sign_outgoing=False)
+        if mode == "sign":
+            setup_signing(ours, key, sign_outgoing=True)
+        got = {"hb": [], "interval": [], "sets": [], "vpe": [], "bad": 0, "signed": 0}
         state = {"log_s": 0.0}
 
         def handle(buf):
             for m in parser.parse_buffer(buf) or []:
                 t = m.get_type()
+                if t == "BAD_DATA":
+                    got["bad"] += 1
+                    continue
+                got["signed"] += bool(getattr(m, "_signed", False))
                 if t == "HEARTBEAT":
                     got["hb"].append((m.get_srcComponent(), m.type, m.autopilot))
                 elif t == "COMMAND_LONG":
@@ -108,7 +148,13 @@ def main():
                 elif m.fix_type >= 3 and fix_bad_since is not None:
                     outages.append((fix_bad_since, log_s))
                     fix_bad_since = None
-            sock.sendto(m.get_msgbuf(), peer)
+            if mode == "sign":
+                # Re-encoded from its fields under the log's ids, and signed.
+                ours.srcSystem, ours.srcComponent = m.get_srcSystem(), m.get_srcComponent()
+                sock.sendto(m.pack(ours), peer)
+                ours.srcSystem, ours.srcComponent = 1, 1
+            else:
+                sock.sendto(m.get_msgbuf(), peer)
         end = time.monotonic() + 0.3
         while time.monotonic() < end:
             try:
@@ -128,6 +174,20 @@ def main():
             failures.append(f"exit code {rc} after SIGTERM")
 
         hb = got["hb"]
+        if key is not None:
+            # Every packet from the bridge carries a signature pymavlink accepts.
+            if got["bad"] or got["signed"] == 0:
+                failures.append(f"{got['bad']} packets without a good signature, {got['signed']} signed")
+        if mode == "unsigned":
+            if got["interval"] or got["vpe"]:
+                failures.append(f"an unsigned autopilot was heard: intervals {got['interval']}, "
+                                f"{len(got['vpe'])} headings")
+            if len(hb) < wall - 1.5:
+                failures.append(f"{len(hb)} heartbeats in {wall:.1f} s")
+            print(f"pymavlink peer, unsigned, bridge requires signing: {log} at {speed:g}x: "
+                  f"{len(hb)} signed heartbeats, {got['bad']} unsigned packets, intervals {got['interval']}, "
+                  f"{len(got['vpe'])} headings, exit {rc}")
+            return finish(failures, child, cfg, key_file)
         if not hb or any(h != (197, 18, 8) for h in hb):
             failures.append(f"heartbeats {set(hb)}")
         if len(hb) < wall - 1.5:
@@ -165,15 +225,28 @@ def main():
         sets = got["sets"]
         if len(sets) < 2 or sets[0][1] != 2 or sets[0][0] - a > 2.0 or sets[-1][1] != 1 or sets[-1][0] < b:
             failures.append(f"source sets {sets} for outage {a:.1f}-{b:.1f} s")
-        print(f"pymavlink peer: {log} at {speed:g}x: {len(hb)} heartbeats (197/18), "
+        print(f"pymavlink peer{', signed' if mode else ''}: {log} at {speed:g}x: "
+              f"{got['signed']} signed packets from the bridge, {got['bad']} not, {len(hb)} heartbeats (197/18), "
               f"intervals {got['interval']}, outage {a:.1f}-{b:.1f} s, {len(got['vpe'])} headings "
               f"({rate:.1f} Hz in the outage), RMS {rms:.2f} deg / max {mx:.2f} deg (n = {len(errs)}), "
               f"source sets {[(round(t, 1), s) for t, s in sets]}, exit {rc} "
               f"{time.monotonic() - t_term:.2f} s after SIGTERM")
-    finally:
-        if child.poll() is None:
-            child.kill()
-        os.unlink(cfg.name)
+    except BaseException:
+        cleanup(child, cfg, key_file)
+        raise
+    finish(failures, child, cfg, key_file)
+
+
+def cleanup(child, cfg, key_file):
+    if child.poll() is None:
+        child.kill()
+    for f in (cfg, key_file):
+        if f is not None and os.path.exists(f.name):
+            os.unlink(f.name)
+
+
+def finish(failures, child, cfg, key_file):
+    cleanup(child, cfg, key_file)
     if failures:
         for f in failures:
             print("FAIL:", f)
