@@ -11,6 +11,7 @@
 use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
@@ -77,18 +78,18 @@ impl StateError {
 }
 
 /// Writes the bytes of a file; behind a trait so a test can make it fail
-/// half-way.
-pub trait FileWriter {
+/// half-way, or fail like a full or read-only disk.
+pub trait FileWriter: Send + Sync {
     /// # Errors
     /// The write failed.
-    fn write_file(&mut self, file: &mut File, bytes: &[u8]) -> std::io::Result<()>;
+    fn write_file(&self, file: &mut File, bytes: &[u8]) -> std::io::Result<()>;
 }
 
 /// The real thing: all the bytes, then fsync.
 pub struct SyncWriter;
 
 impl FileWriter for SyncWriter {
-    fn write_file(&mut self, file: &mut File, bytes: &[u8]) -> std::io::Result<()> {
+    fn write_file(&self, file: &mut File, bytes: &[u8]) -> std::io::Result<()> {
         file.write_all(bytes)?;
         file.sync_all()
     }
@@ -101,7 +102,7 @@ impl FileWriter for SyncWriter {
 ///
 /// # Errors
 /// Any step fails.
-pub fn write_atomic(path: &Path, bytes: &[u8], writer: &mut dyn FileWriter) -> std::io::Result<()> {
+pub fn write_atomic(path: &Path, bytes: &[u8], writer: &dyn FileWriter) -> std::io::Result<()> {
     let mut tmp = path.as_os_str().to_owned();
     tmp.push(format!(".tmp-{}", std::process::id()));
     let tmp = PathBuf::from(tmp);
@@ -151,9 +152,19 @@ pub fn parse(path: &Path, text: &str) -> Result<BridgeState, StateError> {
 }
 
 /// The state file in a directory.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct StateStore {
     dir: PathBuf,
+    /// What every save writes with (tests inject faults here).
+    writer: Arc<dyn FileWriter>,
+}
+
+impl std::fmt::Debug for StateStore {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("StateStore")
+            .field("dir", &self.dir)
+            .finish()
+    }
 }
 
 impl StateStore {
@@ -162,17 +173,53 @@ impl StateStore {
     /// # Errors
     /// The directory cannot be created.
     pub fn open(dir: &Path) -> Result<Self, StateError> {
-        std::fs::create_dir_all(dir).map_err(|source| StateError::Io {
-            path: dir.to_owned(),
-            source,
-        })?;
-        Ok(StateStore {
+        let store = Self::new(dir, Arc::new(SyncWriter));
+        store.create_dir()?;
+        Ok(store)
+    }
+
+    /// The store in `dir`, writing with `writer`; nothing is touched yet
+    /// (every save creates the directory again if it has gone).
+    pub fn new(dir: &Path, writer: Arc<dyn FileWriter>) -> Self {
+        StateStore {
             dir: dir.to_owned(),
+            writer,
+        }
+    }
+
+    /// Creates the directory if it is missing.
+    ///
+    /// # Errors
+    /// It cannot be created.
+    pub fn create_dir(&self) -> Result<(), StateError> {
+        std::fs::create_dir_all(&self.dir).map_err(|source| StateError::Io {
+            path: self.dir.clone(),
+            source,
         })
     }
 
     pub fn path(&self) -> PathBuf {
         self.dir.join(STATE_FILE)
+    }
+
+    /// Removes the temporary files of saves that a crash (`kill -9`, a
+    /// power cut) interrupted, so they do not pile up in the directory;
+    /// returns how many. Best effort: one that cannot be removed is left.
+    pub fn remove_stale_temps(&self) -> usize {
+        let Ok(entries) = std::fs::read_dir(&self.dir) else {
+            return 0;
+        };
+        let prefix = format!("{STATE_FILE}.tmp-");
+        let ours = format!("{prefix}{}", std::process::id());
+        entries
+            .flatten()
+            .filter(|e| {
+                let name = e.file_name();
+                let name = name.to_string_lossy();
+                name.starts_with(&prefix) && name != ours
+            })
+            .filter(|e| std::fs::remove_file(e.path()).is_ok())
+            .count()
     }
 
     /// Reads the saved state: `Ok(None)` when there is none.
@@ -213,12 +260,13 @@ impl StateStore {
         Ok(to)
     }
 
-    /// Saves `state` atomically.
+    /// Saves `state` atomically, creating the directory again if it was
+    /// deleted.
     ///
     /// # Errors
     /// Serialising or any step of the write fails; the old file is then intact.
     pub fn save(&self, state: &BridgeState) -> Result<(), StateError> {
-        self.save_with(state, &mut SyncWriter)
+        self.save_with(state, &*self.writer)
     }
 
     /// [`StateStore::save`] with the given writer (tests inject failures).
@@ -228,8 +276,9 @@ impl StateStore {
     pub fn save_with(
         &self,
         state: &BridgeState,
-        writer: &mut dyn FileWriter,
+        writer: &dyn FileWriter,
     ) -> Result<(), StateError> {
+        self.create_dir()?;
         let path = self.path();
         let mut bytes = serde_json::to_vec(state).map_err(|e| StateError::Corrupt {
             path: path.clone(),
@@ -263,7 +312,7 @@ mod tests {
     /// Writes half the bytes, then fails: a disk that filled up.
     struct HalfThenFail;
     impl FileWriter for HalfThenFail {
-        fn write_file(&mut self, file: &mut File, bytes: &[u8]) -> std::io::Result<()> {
+        fn write_file(&self, file: &mut File, bytes: &[u8]) -> std::io::Result<()> {
             file.write_all(&bytes[..bytes.len() / 2])?;
             Err(std::io::Error::other("disk full"))
         }
@@ -276,7 +325,7 @@ mod tests {
         store.save(&state()).unwrap();
         let mut newer = state();
         newer.reset_counter = 9;
-        let e = store.save_with(&newer, &mut HalfThenFail).unwrap_err();
+        let e = store.save_with(&newer, &HalfThenFail).unwrap_err();
         assert!(e.to_string().contains("disk full"), "{e}");
         assert_eq!(store.load().unwrap(), Some(state()));
         let names: Vec<_> = std::fs::read_dir(dir.path())

@@ -61,6 +61,9 @@ pub struct RunSummary {
     pub restored: bool,
     /// States saved to `state.dir` (periodic and at shutdown).
     pub saves: u64,
+    /// Saves that failed, and how many times that was reported (at most once a minute).
+    pub failed_saves: u64,
+    pub save_fault_reports: u64,
 }
 
 /// What happened on the link.
@@ -392,6 +395,9 @@ impl LiveCore {
             malformed: self.link.malformed,
             unsigned_dropped: self.link.unsigned_dropped,
             bad_signature_dropped: self.link.bad_signature_dropped,
+            saves: 0,
+            failed_saves: 0,
+            state_fault: None,
             source_set: self.source.confirmed,
             rates_hz: self.rates.measured_hz,
         }
@@ -408,6 +414,8 @@ impl LiveCore {
             innovation_rms_deg: self.bridge.innovation_rms_deg(),
             restored: false,
             saves: 0,
+            failed_saves: 0,
+            save_fault_reports: 0,
         }
     }
 }
@@ -461,15 +469,63 @@ pub fn load_bridge(cfg: &Config, store: Option<&StateStore>) -> (Bridge, bool) {
     (Bridge::new(cfg), false)
 }
 
+/// Lets a persistent fault be reported at most once every
+/// [`FAULT_REPORT_EVERY_S`] (tokio's clock, so paused-time tests see it).
+#[derive(Debug, Default)]
+struct Throttle {
+    last: Option<Instant>,
+}
+
+impl Throttle {
+    fn ready(&mut self) -> bool {
+        let due = self
+            .last
+            .is_none_or(|t| t.elapsed() >= Duration::from_secs_f64(FAULT_REPORT_EVERY_S));
+        if due {
+            self.last = Some(Instant::now());
+        }
+        due
+    }
+}
+
 /// Saves in the background so a slow disk (an SD card's fsync) never delays
-/// a heading; one save at a time.
+/// a heading; one save at a time. A save that fails (a full, read-only or
+/// deleted state dir) is retried at the next period; the fault is reported
+/// at most once a minute and shown in the status until a save succeeds.
 struct Saver {
     store: StateStore,
     pending: Option<JoinHandle<Result<(), StateError>>>,
     saves: u64,
+    failed: u64,
+    /// The last failure, while saves fail.
+    fault: Option<String>,
+    /// Failed saves since the fault was last reported.
+    unreported: u64,
+    throttle: Throttle,
+    fault_reports: u64,
 }
 
 impl Saver {
+    fn new(store: StateStore) -> Self {
+        Saver {
+            store,
+            pending: None,
+            saves: 0,
+            failed: 0,
+            fault: None,
+            unreported: 0,
+            throttle: Throttle::default(),
+            fault_reports: 0,
+        }
+    }
+
+    /// Counts a background save that has finished, without waiting.
+    async fn reap(&mut self) {
+        if self.pending.as_ref().is_some_and(|h| h.is_finished()) {
+            self.finish_pending().await;
+        }
+    }
+
     async fn finish_pending(&mut self) {
         if let Some(h) = self.pending.take() {
             self.count(h.await.unwrap_or_else(|e| {
@@ -483,8 +539,30 @@ impl Saver {
 
     fn count(&mut self, r: Result<(), StateError>) {
         match r {
-            Ok(()) => self.saves += 1,
-            Err(e) => tracing::warn!("cannot save the state: {e}"),
+            Ok(()) => {
+                self.saves += 1;
+                if let Some(f) = self.fault.take() {
+                    tracing::info!(
+                        "{}: state saved again (the last of {} failed saves: {f})",
+                        self.store.path().display(),
+                        self.failed
+                    );
+                    self.unreported = 0;
+                }
+            }
+            Err(e) => {
+                self.failed += 1;
+                self.unreported += 1;
+                if self.throttle.ready() {
+                    self.fault_reports += 1;
+                    tracing::warn!(
+                        "cannot save the state: {e} ({} failed saves since the last report; heading output goes on, saving is retried every state.save_every_s, this is reported at most once a minute)",
+                        self.unreported
+                    );
+                    self.unreported = 0;
+                }
+                self.fault = Some(e.to_string());
+            }
         }
     }
 
@@ -524,6 +602,11 @@ pub struct Status {
     /// Packets dropped by the signature check (see [`LinkCounters`]).
     pub unsigned_dropped: u64,
     pub bad_signature_dropped: u64,
+    /// States saved and saves that failed since the start.
+    pub saves: u64,
+    pub failed_saves: u64,
+    /// Why saving fails, while it does (`None` once a save succeeds again).
+    pub state_fault: Option<String>,
     pub source_set: Option<u8>,
     /// Measured RAW_IMU, ATTITUDE, GPS_RAW_INT, SYS_STATUS rates, Hz.
     pub rates_hz: [Option<f64>; 4],
@@ -741,6 +824,25 @@ pub async fn run(
     url: &str,
     shutdown: impl Future<Output = ()>,
 ) -> Result<RunSummary, LiveError> {
+    let store = cfg
+        .state
+        .dir
+        .as_deref()
+        .map(|d| StateStore::new(d, Arc::new(crate::state::SyncWriter)));
+    run_with_store(cfg, url, store, shutdown).await
+}
+
+/// [`run`] with the state kept by `store` (which `run` makes from
+/// `state.dir`): a test passes one whose writer fails like a full disk.
+///
+/// # Errors
+/// As [`run`].
+pub async fn run_with_store(
+    cfg: Config,
+    url: &str,
+    store: Option<StateStore>,
+    shutdown: impl Future<Output = ()>,
+) -> Result<RunSummary, LiveError> {
     ConnectionAddress::parse_address(url).map_err(|source| LiveError::Address {
         url: url.to_owned(),
         source,
@@ -774,12 +876,21 @@ pub async fn run(
         signing,
     )));
 
-    let mut saver = match &cfg.state.dir {
-        Some(d) => Some(Saver {
-            store: StateStore::open(d)?,
-            pending: None,
-            saves: 0,
-        }),
+    let mut saver = match store {
+        Some(store) => {
+            // A state dir that cannot be made now is a fault like any later
+            // one: heading goes on, and every save tries again.
+            if let Err(e) = store.create_dir() {
+                tracing::warn!(
+                    "cannot create the state dir: {e}: heading output goes on, saving is retried"
+                );
+            }
+            let stale = store.remove_stale_temps();
+            if stale > 0 {
+                tracing::info!("removed {stale} temporary files of interrupted saves");
+            }
+            Some(Saver::new(store))
+        }
         None => {
             tracing::info!("state.dir not set: what is learned is not kept across runs");
             None
@@ -796,6 +907,7 @@ pub async fn run(
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut status = tokio::time::interval_at(Instant::now() + STATUS_EVERY, STATUS_EVERY);
     status.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut status_throttle = Throttle::default();
     tokio::pin!(shutdown);
 
     loop {
@@ -813,8 +925,13 @@ pub async fn run(
                 None => return Err(LiveError::LinkTask),
             },
             _ = heartbeat.tick() => core.heartbeat(),
-            _ = tick.tick() => core.on_tick(clock.wall_s()),
-            _ = status.tick() => report_status(&core, &cfg),
+            _ = tick.tick() => {
+                core.on_tick(clock.wall_s());
+                if let Some(s) = saver.as_mut() {
+                    s.reap().await;
+                }
+            }
+            _ = status.tick() => report_status(&core, &cfg, saver.as_ref(), &mut status_throttle),
             _ = save.tick(), if saver.is_some() => {
                 if let Some(s) = saver.as_mut() {
                     s.periodic(core.bridge.snapshot()).await;
@@ -836,13 +953,20 @@ pub async fn run(
     if let Some(s) = saver.as_mut() {
         s.last(core.bridge.snapshot()).await;
         summary.saves = s.saves;
+        summary.failed_saves = s.failed;
+        summary.save_fault_reports = s.fault_reports;
     }
-    report_status(&core, &cfg);
+    report_status(&core, &cfg, saver.as_ref(), &mut status_throttle);
     Ok(summary)
 }
 
-fn report_status(core: &LiveCore, cfg: &Config) {
-    let s = core.status();
+fn report_status(core: &LiveCore, cfg: &Config, saver: Option<&Saver>, throttle: &mut Throttle) {
+    let mut s = core.status();
+    if let Some(sv) = saver {
+        s.saves = sv.saves;
+        s.failed_saves = sv.failed;
+        s.state_fault = sv.fault.clone();
+    }
     tracing::info!(
         "status: link {}, GPS {}, trained {} samples, innovation RMS {}, {}, {} headings sent, {} received ({} malformed, {} unsigned and {} badly signed dropped)",
         s.link,
@@ -866,7 +990,12 @@ fn report_status(core: &LiveCore, cfg: &Config) {
             .map_err(std::io::Error::other)
             .and_then(|j| write_atomic(p, &(j + "\n")));
         if let Err(e) = r {
-            tracing::warn!("{}: cannot write the status file: {e}", p.display());
+            if throttle.ready() {
+                tracing::warn!(
+                    "{}: cannot write the status file: {e} (reported at most once a minute)",
+                    p.display()
+                );
+            }
         }
     }
 }
