@@ -25,7 +25,8 @@
 //!   and its atomic file in `state.dir`.
 //! - [`live`]: the live bridge (`magbridge run`): the core on a MAVLink link with tokio,
 //!   heartbeats, stream requests, source-set switching, link faults
-//!   ([`live::citizen`]: those duties sans-I/O; [`live::standin`]: a stand-in autopilot over UDP).
+//!   ([`live::citizen`]: those duties sans-I/O; [`live::signing`]: MAVLink 2 signing;
+//!   [`live::standin`]: a stand-in autopilot over UDP, which can sign and bring a spoofer).
 //! - [`evaluate`]: every log with every model, in one table.
 //! - [`replay`]: a tlog through the core, scored against truth; [`report`] and [`plot`] show it.
 //! - [`sim`]: the simulator that writes ArduPilot-like telemetry logs with SIMSTATE truth.

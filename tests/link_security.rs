@@ -303,7 +303,8 @@ fn a_missing_key_file_exits_2_naming_it() {
     assert_eq!(o.status.code(), Some(2), "{e}");
     assert_eq!(e.trim().lines().count(), 1, "{e}");
     assert!(
-        e.contains("link.signing.key_file /nonexistent/magbridge.key"),
+        e.contains("link.signing.key_file /nonexistent/magbridge.key: No such file")
+            && e.matches("No such file").count() == 1,
         "{e}"
     );
     std::fs::write(&cfg, "[link.signing]\nrequire = true\n").unwrap();

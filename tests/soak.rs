@@ -113,7 +113,7 @@ impl Flight {
         });
         self.push(out, AP, &imu);
         count += 1;
-        if k % (IMU_HZ / 10) == 0 {
+        if k.is_multiple_of(IMU_HZ / 10) {
             let att = MavMessage::ATTITUDE(ATTITUDE_DATA {
                 time_boot_ms: boot_ms,
                 yaw: psi as f32,
@@ -123,7 +123,7 @@ impl Flight {
             self.push(out, AP, &att);
             count += 1;
         }
-        if k % (IMU_HZ / 5) == 0 {
+        if k.is_multiple_of(IMU_HZ / 5) {
             let lost = in_outage(t, &self.outages);
             let gps = MavMessage::GPS_RAW_INT(GPS_RAW_INT_DATA {
                 time_usec: ((self.unix0_s + t) * 1e6) as u64,
@@ -148,7 +148,7 @@ impl Flight {
             self.push(out, AP, &gps);
             count += 1;
         }
-        if k % IMU_HZ == 0 {
+        if k.is_multiple_of(IMU_HZ) {
             let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
                 mavtype: MavType::MAV_TYPE_GROUND_ROVER,
                 autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,

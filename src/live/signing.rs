@@ -22,10 +22,12 @@ const IFLAG_SIGNED: u8 = 0x01;
 /// Why the key could not be had.
 #[derive(Debug, thiserror::Error)]
 pub enum SigningError {
-    #[error("link.signing.key_file {path}: {source}")]
+    /// (`reason`, not `source`: the message already says it, and a source
+    /// would print it twice in the one-line report.)
+    #[error("link.signing.key_file {path}: {reason}")]
     Read {
         path: PathBuf,
-        source: std::io::Error,
+        reason: std::io::Error,
     },
     #[error(
         "link.signing.key_file {path}: empty: must hold 64 hex digits (the key) or a passphrase"
@@ -59,9 +61,9 @@ pub fn key_from_text(text: &str) -> Option<[u8; 32]> {
 /// # Errors
 /// The file cannot be read (missing, no permission, not text), or is empty.
 pub fn load_key(path: &Path) -> Result<[u8; 32], SigningError> {
-    let text = std::fs::read_to_string(path).map_err(|source| SigningError::Read {
+    let text = std::fs::read_to_string(path).map_err(|reason| SigningError::Read {
         path: path.to_owned(),
-        source,
+        reason,
     })?;
     key_from_text(&text).ok_or_else(|| SigningError::Empty {
         path: path.to_owned(),
