@@ -8,6 +8,7 @@
 //! the whole program against a stand-in autopilot ([`standin`]).
 
 pub mod citizen;
+pub mod signing;
 pub mod standin;
 
 use std::future::Future;
@@ -17,7 +18,9 @@ use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::{MavCmd, MavMessage};
 use mavlink::error::{MessageReadError, MessageWriteError};
-use mavlink::{AsyncConnection, AsyncMavConnection, ConnectionAddress, MavHeader, Message};
+use mavlink::{
+    AsyncConnection, AsyncMavConnection, ConnectionAddress, MAVLinkMessageRaw, MavHeader, Message,
+};
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
 use tokio::time::Instant;
@@ -27,6 +30,7 @@ use crate::config::Config;
 use crate::gps::GpsState;
 use crate::state::{StateError, StateStore};
 use citizen::{RateMonitor, SourceSwitch, StreamRequests};
+use signing::{LinkSigning, SigningError, Verdict};
 
 /// What `run` could not start with.
 #[derive(Debug, thiserror::Error)]
@@ -39,6 +43,8 @@ pub enum LiveError {
     LinkTask,
     #[error("state.dir {0}")]
     State(#[from] StateError),
+    #[error(transparent)]
+    Signing(#[from] SigningError),
 }
 
 /// What a run did, for the demo and the tests.
@@ -55,6 +61,9 @@ pub struct RunSummary {
     pub restored: bool,
     /// States saved to `state.dir` (periodic and at shutdown).
     pub saves: u64,
+    /// Saves that failed, and how many times that was reported (at most once a minute).
+    pub failed_saves: u64,
+    pub save_fault_reports: u64,
 }
 
 /// What happened on the link.
@@ -70,6 +79,11 @@ pub struct LinkCounters {
     pub reconnects: u64,
     /// Times the autopilot went silent for `link.timeout_s`.
     pub silences: u64,
+    /// Packets dropped unread because they were not signed (`link.signing.require`).
+    pub unsigned_dropped: u64,
+    /// Packets dropped unread because their signature did not verify (another
+    /// key, or a timestamp already seen: a replay).
+    pub bad_signature_dropped: u64,
 }
 
 /// Wall clock: UNIX µs at the start plus tokio's monotonic time since, so that
@@ -110,6 +124,8 @@ enum Inbound {
         msg: MavMessage,
     },
     Malformed,
+    /// Dropped by the signature check.
+    Rejected(Verdict),
     Down(String),
     Up,
 }
@@ -168,6 +184,8 @@ pub struct LiveCore {
     pub source: SourceSwitch,
     pub link: LinkCounters,
     sequence: u8,
+    /// When packets dropped by the signature check were last reported (wall s).
+    rejected_reported_s: Option<f64>,
 }
 
 impl LiveCore {
@@ -188,6 +206,7 @@ impl LiveCore {
             source: SourceSwitch::default(),
             link: LinkCounters::default(),
             sequence: 0,
+            rejected_reported_s: None,
         }
     }
 
@@ -328,6 +347,27 @@ impl LiveCore {
         }
     }
 
+    /// A packet the signature check dropped: counted, and reported at most
+    /// once a minute (a spoofer must not flood the log).
+    pub fn on_rejected(&mut self, wall_s: f64, verdict: Verdict) {
+        match verdict {
+            Verdict::Accept => return,
+            Verdict::Unsigned => self.link.unsigned_dropped += 1,
+            Verdict::BadSignature => self.link.bad_signature_dropped += 1,
+        }
+        if self
+            .rejected_reported_s
+            .is_none_or(|t| wall_s - t >= FAULT_REPORT_EVERY_S)
+        {
+            self.rejected_reported_s = Some(wall_s);
+            tracing::warn!(
+                "dropping packets that fail the signature check: {} unsigned, {} badly signed so far",
+                self.link.unsigned_dropped,
+                self.link.bad_signature_dropped
+            );
+        }
+    }
+
     pub fn on_link_down(&mut self, why: &str) {
         tracing::warn!("link failed: {why}: reconnecting");
         self.link_state = LinkState::Down;
@@ -353,6 +393,11 @@ impl LiveCore {
             sent: c.sent,
             received: self.link.received,
             malformed: self.link.malformed,
+            unsigned_dropped: self.link.unsigned_dropped,
+            bad_signature_dropped: self.link.bad_signature_dropped,
+            saves: 0,
+            failed_saves: 0,
+            state_fault: None,
             source_set: self.source.confirmed,
             rates_hz: self.rates.measured_hz,
         }
@@ -369,6 +414,8 @@ impl LiveCore {
             innovation_rms_deg: self.bridge.innovation_rms_deg(),
             restored: false,
             saves: 0,
+            failed_saves: 0,
+            save_fault_reports: 0,
         }
     }
 }
@@ -422,15 +469,63 @@ pub fn load_bridge(cfg: &Config, store: Option<&StateStore>) -> (Bridge, bool) {
     (Bridge::new(cfg), false)
 }
 
+/// Lets a persistent fault be reported at most once every
+/// [`FAULT_REPORT_EVERY_S`] (tokio's clock, so paused-time tests see it).
+#[derive(Debug, Default)]
+struct Throttle {
+    last: Option<Instant>,
+}
+
+impl Throttle {
+    fn ready(&mut self) -> bool {
+        let due = self
+            .last
+            .is_none_or(|t| t.elapsed() >= Duration::from_secs_f64(FAULT_REPORT_EVERY_S));
+        if due {
+            self.last = Some(Instant::now());
+        }
+        due
+    }
+}
+
 /// Saves in the background so a slow disk (an SD card's fsync) never delays
-/// a heading; one save at a time.
+/// a heading; one save at a time. A save that fails (a full, read-only or
+/// deleted state dir) is retried at the next period; the fault is reported
+/// at most once a minute and shown in the status until a save succeeds.
 struct Saver {
     store: StateStore,
     pending: Option<JoinHandle<Result<(), StateError>>>,
     saves: u64,
+    failed: u64,
+    /// The last failure, while saves fail.
+    fault: Option<String>,
+    /// Failed saves since the fault was last reported.
+    unreported: u64,
+    throttle: Throttle,
+    fault_reports: u64,
 }
 
 impl Saver {
+    fn new(store: StateStore) -> Self {
+        Saver {
+            store,
+            pending: None,
+            saves: 0,
+            failed: 0,
+            fault: None,
+            unreported: 0,
+            throttle: Throttle::default(),
+            fault_reports: 0,
+        }
+    }
+
+    /// Counts a background save that has finished, without waiting.
+    async fn reap(&mut self) {
+        if self.pending.as_ref().is_some_and(|h| h.is_finished()) {
+            self.finish_pending().await;
+        }
+    }
+
     async fn finish_pending(&mut self) {
         if let Some(h) = self.pending.take() {
             self.count(h.await.unwrap_or_else(|e| {
@@ -444,8 +539,30 @@ impl Saver {
 
     fn count(&mut self, r: Result<(), StateError>) {
         match r {
-            Ok(()) => self.saves += 1,
-            Err(e) => tracing::warn!("cannot save the state: {e}"),
+            Ok(()) => {
+                self.saves += 1;
+                if let Some(f) = self.fault.take() {
+                    tracing::info!(
+                        "{}: state saved again (the last of {} failed saves: {f})",
+                        self.store.path().display(),
+                        self.failed
+                    );
+                    self.unreported = 0;
+                }
+            }
+            Err(e) => {
+                self.failed += 1;
+                self.unreported += 1;
+                if self.throttle.ready() {
+                    self.fault_reports += 1;
+                    tracing::warn!(
+                        "cannot save the state: {e} ({} failed saves since the last report; heading output goes on, saving is retried every state.save_every_s, this is reported at most once a minute)",
+                        self.unreported
+                    );
+                    self.unreported = 0;
+                }
+                self.fault = Some(e.to_string());
+            }
         }
     }
 
@@ -482,6 +599,14 @@ pub struct Status {
     pub sent: u64,
     pub received: u64,
     pub malformed: u64,
+    /// Packets dropped by the signature check (see [`LinkCounters`]).
+    pub unsigned_dropped: u64,
+    pub bad_signature_dropped: u64,
+    /// States saved and saves that failed since the start.
+    pub saves: u64,
+    pub failed_saves: u64,
+    /// Why saving fails, while it does (`None` once a save succeeds again).
+    pub state_fault: Option<String>,
     pub source_set: Option<u8>,
     /// Measured RAW_IMU, ATTITUDE, GPS_RAW_INT, SYS_STATUS rates, Hz.
     pub rates_hz: [Option<f64>; 4],
@@ -520,7 +645,15 @@ const BACKOFF_MIN: Duration = Duration::from_millis(250);
 const BACKOFF_MAX: Duration = Duration::from_secs(5);
 
 /// Receives until the transport fails; returns why.
-async fn read_loop(conn: Arc<Conn>, clock: Clock, tx: mpsc::Sender<Inbound>) -> String {
+async fn read_loop(
+    conn: Arc<Conn>,
+    clock: Clock,
+    tx: mpsc::Sender<Inbound>,
+    signing: Option<Arc<LinkSigning>>,
+) -> String {
+    if let Some(s) = signing {
+        return read_loop_signed(conn, clock, tx, &s).await;
+    }
     loop {
         // `try_recv` (not `recv`) so decode errors come back to be counted.
         let item = match conn.try_recv().await {
@@ -543,10 +676,68 @@ async fn read_loop(conn: Arc<Conn>, clock: Clock, tx: mpsc::Sender<Inbound>) -> 
     }
 }
 
+/// [`read_loop`] with the signature check: raw packets, checked before they
+/// are decoded. (The crate frames raw packets of known ids only, so what the
+/// other loop counts as malformed is skipped here without a count.)
+async fn read_loop_signed(
+    conn: Arc<Conn>,
+    clock: Clock,
+    tx: mpsc::Sender<Inbound>,
+    signing: &LinkSigning,
+) -> String {
+    loop {
+        let raw = match conn.recv_raw().await {
+            Ok(raw) => raw,
+            Err(MessageReadError::Parse(_)) => continue,
+            Err(MessageReadError::Io(e)) => match e.kind() {
+                std::io::ErrorKind::Interrupted
+                | std::io::ErrorKind::WouldBlock
+                | std::io::ErrorKind::TimedOut => continue,
+                _ => return e.to_string(),
+            },
+        };
+        let item = match signing.check(&raw) {
+            Verdict::Accept => {
+                let version = match raw {
+                    MAVLinkMessageRaw::V1(_) => mavlink::MavlinkVersion::V1,
+                    MAVLinkMessageRaw::V2(_) => mavlink::MavlinkVersion::V2,
+                };
+                match MavMessage::parse(version, raw.message_id(), raw.payload()) {
+                    Ok(msg) => Inbound::Message {
+                        recv_us: clock.now_us(),
+                        header: MavHeader {
+                            system_id: raw.system_id(),
+                            component_id: raw.component_id(),
+                            sequence: raw.sequence(),
+                        },
+                        msg,
+                    },
+                    Err(_) => Inbound::Malformed,
+                }
+            }
+            v => Inbound::Rejected(v),
+        };
+        if tx.send(item).await.is_err() {
+            return "core stopped".into();
+        }
+    }
+}
+
 /// Sends until the transport fails; returns why.
-async fn write_loop(conn: &Conn, rx: &mut mpsc::Receiver<Outgoing>) -> String {
+async fn write_loop(
+    conn: &Conn,
+    rx: &mut mpsc::Receiver<Outgoing>,
+    signing: Option<&LinkSigning>,
+) -> String {
     while let Some(o) = rx.recv().await {
-        match conn.send(&o.header, &o.msg).await {
+        let sent = match signing {
+            Some(s) => {
+                conn.send_raw(&MAVLinkMessageRaw::V2(s.sign(o.header, &o.msg)))
+                    .await
+            }
+            None => conn.send(&o.header, &o.msg).await,
+        };
+        match sent {
             Ok(_) => {}
             Err(MessageWriteError::Io(e)) => return e.to_string(),
             Err(e) => tracing::warn!("cannot encode {}: {e}", o.msg.message_name()),
@@ -563,6 +754,7 @@ async fn drive_link(
     clock: Clock,
     tx: mpsc::Sender<Inbound>,
     mut rx: mpsc::Receiver<Outgoing>,
+    signing: Option<Arc<LinkSigning>>,
 ) {
     let mut conn = Some(first);
     let mut backoff = BACKOFF_MIN;
@@ -588,10 +780,15 @@ async fn drive_link(
         };
         let c = Arc::new(c);
         let opened = Instant::now();
-        let mut reader = TaskGuard(tokio::spawn(read_loop(c.clone(), clock, tx.clone())));
+        let mut reader = TaskGuard(tokio::spawn(read_loop(
+            c.clone(),
+            clock,
+            tx.clone(),
+            signing.clone(),
+        )));
         let why = tokio::select! {
             r = &mut reader.0 => r.unwrap_or_else(|e| e.to_string()),
-            w = write_loop(&c, &mut rx) => w,
+            w = write_loop(&c, &mut rx, signing.as_deref()) => w,
         };
         drop(reader);
         if tx.is_closed() {
@@ -606,6 +803,10 @@ async fn drive_link(
     }
 }
 
+/// A fault that persists (packets failing the signature check, a state dir
+/// that cannot be written) is reported at most this often, seconds.
+pub const FAULT_REPORT_EVERY_S: f64 = 60.0;
+
 /// How often the link timeout, command retries and rates are looked at.
 const TICK: Duration = Duration::from_millis(100);
 /// The status line's period.
@@ -614,18 +815,50 @@ pub const STATUS_EVERY: Duration = Duration::from_secs(10);
 /// Runs the live bridge on the link `url` until `shutdown` completes.
 ///
 /// # Errors
-/// The URL does not parse, or the link cannot be opened at the start (a
-/// serial device that does not exist, a port in use). Later failures of the
+/// The URL does not parse, the link cannot be opened at the start (a
+/// serial device that does not exist, a port in use), or the signing key
+/// file cannot be read. Later failures of the
 /// link are reconnected, never returned.
 pub async fn run(
     cfg: Config,
     url: &str,
     shutdown: impl Future<Output = ()>,
 ) -> Result<RunSummary, LiveError> {
+    let store = cfg
+        .state
+        .dir
+        .as_deref()
+        .map(|d| StateStore::new(d, Arc::new(crate::state::SyncWriter)));
+    run_with_store(cfg, url, store, shutdown).await
+}
+
+/// [`run`] with the state kept by `store` (which `run` makes from
+/// `state.dir`): a test passes one whose writer fails like a full disk.
+///
+/// # Errors
+/// As [`run`].
+pub async fn run_with_store(
+    cfg: Config,
+    url: &str,
+    store: Option<StateStore>,
+    shutdown: impl Future<Output = ()>,
+) -> Result<RunSummary, LiveError> {
     ConnectionAddress::parse_address(url).map_err(|source| LiveError::Address {
         url: url.to_owned(),
         source,
     })?;
+    let signing = LinkSigning::from_settings(&cfg.link.signing)?.map(Arc::new);
+    if signing.is_some() {
+        tracing::info!(
+            "MAVLink 2 signing on (link id {}); unsigned packets {}",
+            cfg.link.signing.link_id,
+            if cfg.link.signing.require {
+                "dropped"
+            } else {
+                "accepted"
+            }
+        );
+    }
     let first = connect(url).await.map_err(|source| LiveError::Connect {
         url: url.to_owned(),
         source,
@@ -640,14 +873,24 @@ pub async fn run(
         clock,
         in_tx,
         out_rx,
+        signing,
     )));
 
-    let mut saver = match &cfg.state.dir {
-        Some(d) => Some(Saver {
-            store: StateStore::open(d)?,
-            pending: None,
-            saves: 0,
-        }),
+    let mut saver = match store {
+        Some(store) => {
+            // A state dir that cannot be made now is a fault like any later
+            // one: heading goes on, and every save tries again.
+            if let Err(e) = store.create_dir() {
+                tracing::warn!(
+                    "cannot create the state dir: {e}: heading output goes on, saving is retried"
+                );
+            }
+            let stale = store.remove_stale_temps();
+            if stale > 0 {
+                tracing::info!("removed {stale} temporary files of interrupted saves");
+            }
+            Some(Saver::new(store))
+        }
         None => {
             tracing::info!("state.dir not set: what is learned is not kept across runs");
             None
@@ -664,6 +907,7 @@ pub async fn run(
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut status = tokio::time::interval_at(Instant::now() + STATUS_EVERY, STATUS_EVERY);
     status.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut status_throttle = Throttle::default();
     tokio::pin!(shutdown);
 
     loop {
@@ -675,13 +919,19 @@ pub async fn run(
                     core.on_message(clock.wall_s(), recv_us, &header, &msg);
                 }
                 Some(Inbound::Malformed) => core.link.malformed += 1,
+                Some(Inbound::Rejected(v)) => core.on_rejected(clock.wall_s(), v),
                 Some(Inbound::Down(why)) => core.on_link_down(&why),
                 Some(Inbound::Up) => core.on_link_up(),
                 None => return Err(LiveError::LinkTask),
             },
             _ = heartbeat.tick() => core.heartbeat(),
-            _ = tick.tick() => core.on_tick(clock.wall_s()),
-            _ = status.tick() => report_status(&core, &cfg),
+            _ = tick.tick() => {
+                core.on_tick(clock.wall_s());
+                if let Some(s) = saver.as_mut() {
+                    s.reap().await;
+                }
+            }
+            _ = status.tick() => report_status(&core, &cfg, saver.as_ref(), &mut status_throttle),
             _ = save.tick(), if saver.is_some() => {
                 if let Some(s) = saver.as_mut() {
                     s.periodic(core.bridge.snapshot()).await;
@@ -703,15 +953,22 @@ pub async fn run(
     if let Some(s) = saver.as_mut() {
         s.last(core.bridge.snapshot()).await;
         summary.saves = s.saves;
+        summary.failed_saves = s.failed;
+        summary.save_fault_reports = s.fault_reports;
     }
-    report_status(&core, &cfg);
+    report_status(&core, &cfg, saver.as_ref(), &mut status_throttle);
     Ok(summary)
 }
 
-fn report_status(core: &LiveCore, cfg: &Config) {
-    let s = core.status();
+fn report_status(core: &LiveCore, cfg: &Config, saver: Option<&Saver>, throttle: &mut Throttle) {
+    let mut s = core.status();
+    if let Some(sv) = saver {
+        s.saves = sv.saves;
+        s.failed_saves = sv.failed;
+        s.state_fault = sv.fault.clone();
+    }
     tracing::info!(
-        "status: link {}, GPS {}, trained {} samples, innovation RMS {}, {}, {} headings sent, {} received ({} malformed)",
+        "status: link {}, GPS {}, trained {} samples, innovation RMS {}, {}, {} headings sent, {} received ({} malformed, {} unsigned and {} badly signed dropped)",
         s.link,
         s.gps,
         s.training_samples,
@@ -723,7 +980,9 @@ fn report_status(core: &LiveCore, cfg: &Config) {
         },
         s.sent,
         s.received,
-        s.malformed
+        s.malformed,
+        s.unsigned_dropped,
+        s.bad_signature_dropped
     );
     if let Some(p) = &cfg.state.status_file {
         // A few hundred bytes every 10 s: blocking the runtime for it is cheaper than a thread.
@@ -731,7 +990,12 @@ fn report_status(core: &LiveCore, cfg: &Config) {
             .map_err(std::io::Error::other)
             .and_then(|j| write_atomic(p, &(j + "\n")));
         if let Err(e) = r {
-            tracing::warn!("{}: cannot write the status file: {e}", p.display());
+            if throttle.ready() {
+                tracing::warn!(
+                    "{}: cannot write the status file: {e} (reported at most once a minute)",
+                    p.display()
+                );
+            }
         }
     }
 }
