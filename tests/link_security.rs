@@ -14,6 +14,10 @@ use magbridge::sim::{self, Scenario, SimOptions};
 use magbridge::tlog::{Frame, TlogWriter};
 
 const OUTAGE: (f64, f64) = (200.0, 250.0);
+
+/// The tests that run several bridges at once take turns, so that the
+/// machine's two cores are not shared by a dozen of them.
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 const KEY: [u8; 32] = *b"magbridge-test-key-32-bytes-long";
 const WRONG_KEY: [u8; 32] = *b"not-the-key-of-this-link-at-all!";
 
@@ -104,10 +108,14 @@ fn outcome(name: &str, r: &StandinReport, s: &RunSummary) -> (u64, usize, f64) {
     (s.training_samples, inside, rms)
 }
 
-/// The spoofed run trained on the same samples and sent the same headings as
-/// the clean one (counts within 1 %: the runs are paced by the wall clock).
+/// The spoofed run trained and sent as the clean one did. Measured they are
+/// identical; the tolerance is for the wall clock: at 30x a stall of 50 ms
+/// on a busy machine is 1.5 s of log, enough for the GPS to count as lost
+/// for a moment and training to pause for EKF3's 10 s (once seen: 1859
+/// samples instead of 1999 in a clean run). Believed, the spoofer's
+/// inverted GPS health stops training and outage output outright.
 fn assert_unchanged(name: &str, clean: (u64, usize, f64), spoofed: (u64, usize, f64)) {
-    let close = |a: f64, b: f64| (a - b).abs() <= 0.01 * a.max(b) + 2.0;
+    let close = |a: f64, b: f64| (a - b).abs() <= 0.1 * a.max(b);
     assert!(
         close(clean.0 as f64, spoofed.0 as f64),
         "{name}: trained {} samples, {} without the spoofer",
@@ -130,6 +138,7 @@ fn assert_unchanged(name: &str, clean: (u64, usize, f64), spoofed: (u64, usize, 
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_spoofer_with_other_ids_changes_nothing_and_would_if_believed() {
+    let _turn = ONE_AT_A_TIME.lock().await;
     // Pinned to the spoofer's ids, the bridge believes it: the control that
     // shows its poison bites.
     let mut believer = Config::embedded();
@@ -212,6 +221,7 @@ async fn fake_acks_from_another_component_are_not_acted_on() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn with_signing_required_only_the_signed_autopilot_is_heard() {
+    let _turn = ONE_AT_A_TIME.lock().await;
     let dir = tempfile::tempdir().unwrap();
     let signed = |spoofer: Option<Spoofer>| StandinOptions {
         speed: 30.0,
@@ -246,24 +256,30 @@ async fn with_signing_required_only_the_signed_autopilot_is_heard() {
         (0, 0)
     );
 
-    let (r, s) = &unsigned_spoofer;
-    let o = outcome("unsigned spoofer with the autopilot's ids", r, s);
-    assert_unchanged("unsigned spoofer", c, o);
-    assert!(
-        s.link.unsigned_dropped as f64 >= 0.95 * r.spoofed_sent as f64,
-        "{:?}",
-        s.link
-    );
-    assert_eq!(s.counters.foreign, 0, "nothing of it reached the core");
-
-    let (r, s) = &wrong_key_spoofer;
-    let o = outcome("spoofer signing with another key", r, s);
-    assert_unchanged("wrongly signed spoofer", c, o);
-    assert!(
-        s.link.bad_signature_dropped as f64 >= 0.95 * r.spoofed_sent as f64,
-        "{:?}",
-        s.link
-    );
+    for (name, (r, s), dropped) in [
+        (
+            "unsigned spoofer with the autopilot's ids",
+            &unsigned_spoofer,
+            unsigned_spoofer.1.link.unsigned_dropped,
+        ),
+        (
+            "spoofer with the autopilot's ids signing with another key",
+            &wrong_key_spoofer,
+            wrong_key_spoofer.1.link.bad_signature_dropped,
+        ),
+    ] {
+        let o = outcome(name, r, s);
+        assert_unchanged(name, c, o);
+        assert!(
+            dropped as f64 >= 0.95 * r.spoofed_sent as f64,
+            "{name}: {:?}",
+            s.link
+        );
+        assert_eq!(
+            s.counters.foreign, 0,
+            "{name}: nothing of it reached the core"
+        );
+    }
 
     // An autopilot that does not sign is not heard at all: no streams asked,
     // nothing trained, nothing sent; heartbeats (signed) go on.
@@ -277,6 +293,7 @@ async fn with_signing_required_only_the_signed_autopilot_is_heard() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn signing_not_required_still_hears_an_autopilot_that_does_not_sign() {
+    let _turn = ONE_AT_A_TIME.lock().await;
     let dir = tempfile::tempdir().unwrap();
     let (r, s) = play(signed_config(dir.path(), false), plain()).await;
     let o = outcome("unsigned autopilot, signing not required", &r, &s);
