@@ -35,10 +35,12 @@ use signing::{LinkSigning, SigningError, Verdict};
 /// What `run` could not start with.
 #[derive(Debug, thiserror::Error)]
 pub enum LiveError {
-    #[error("{url}: not a connection URL (udpin:HOST:PORT, udpout:HOST:PORT, tcpin:HOST:PORT, tcpout:HOST:PORT, serial:PATH:BAUD): {source}")]
-    Address { url: String, source: std::io::Error },
-    #[error("{url}: cannot open the link: {source}")]
-    Connect { url: String, source: std::io::Error },
+    #[error("{url}: not a connection URL (udpin:HOST:PORT, udpout:HOST:PORT, tcpin:HOST:PORT, tcpout:HOST:PORT, serial:PATH:BAUD): {reason}")]
+    Address { url: String, reason: std::io::Error },
+    // `reason`, not `source`: the message carries it already, and a source
+    // would be printed a second time by `{:#}` at the top.
+    #[error("{url}: cannot open the link: {reason}")]
+    Connect { url: String, reason: std::io::Error },
     #[error("the link task stopped unexpectedly")]
     LinkTask,
     #[error("state.dir {0}")]
@@ -843,9 +845,9 @@ pub async fn run_with_store(
     store: Option<StateStore>,
     shutdown: impl Future<Output = ()>,
 ) -> Result<RunSummary, LiveError> {
-    ConnectionAddress::parse_address(url).map_err(|source| LiveError::Address {
+    ConnectionAddress::parse_address(url).map_err(|reason| LiveError::Address {
         url: url.to_owned(),
-        source,
+        reason,
     })?;
     let signing = LinkSigning::from_settings(&cfg.link.signing)?.map(Arc::new);
     if signing.is_some() {
@@ -859,9 +861,9 @@ pub async fn run_with_store(
             }
         );
     }
-    let first = connect(url).await.map_err(|source| LiveError::Connect {
+    let first = connect(url).await.map_err(|reason| LiveError::Connect {
         url: url.to_owned(),
-        source,
+        reason,
     })?;
     tracing::info!("{url}: link open");
     let clock = Clock::start();
