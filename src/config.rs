@@ -10,6 +10,7 @@ use crate::compensator::deviation::DeviationConfig;
 use crate::compensator::field::FieldConfig;
 use crate::compensator::hybrid::HybridConfig;
 use crate::compensator::paper::PaperConfig;
+use crate::compensator::residual::ResidualConfig;
 pub use crate::config_error::{check_range, ConfigError};
 use crate::wavelet::WaveletDenoiser;
 
@@ -120,6 +121,9 @@ pub enum ModelKind {
     Field,
     /// The field calibration, then a heading-residual model on what it leaves.
     Hybrid,
+    /// A wrap-safe network correcting the raw heading from its harmonics, tilt,
+    /// the field's departure from the WMM and the current (decoupled EKF).
+    Residual,
 }
 
 impl ModelKind {
@@ -130,6 +134,7 @@ impl ModelKind {
         ModelKind::Deviation5,
         ModelKind::Field,
         ModelKind::Hybrid,
+        ModelKind::Residual,
     ];
 
     /// The name used in config files and reports.
@@ -140,6 +145,7 @@ impl ModelKind {
             ModelKind::Deviation5 => "deviation5",
             ModelKind::Field => "field",
             ModelKind::Hybrid => "hybrid",
+            ModelKind::Residual => "residual",
         }
     }
 }
@@ -152,6 +158,7 @@ pub struct CompensatorConfig {
     pub deviation5: DeviationConfig,
     pub field: FieldConfig,
     pub hybrid: HybridConfig,
+    pub residual: ResidualConfig,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -377,6 +384,7 @@ impl Config {
         self.compensator.deviation5.validate()?;
         self.compensator.field.validate()?;
         self.compensator.hybrid.validate()?;
+        self.compensator.residual.validate()?;
         let r = &self.readiness;
         check_range("readiness.min_samples", r.min_samples as f64, 1.0, 1e7)?;
         check_range("readiness.min_sectors", r.min_sectors as f64, 0.0, 12.0)?;
@@ -488,6 +496,7 @@ mod tests {
             ("deviation5", ModelKind::Deviation5),
             ("field", ModelKind::Field),
             ("hybrid", ModelKind::Hybrid),
+            ("residual", ModelKind::Residual),
         ] {
             let text = format!("[compensator]\nmodel = \"{name}\"\n");
             let cfg = Config::from_toml_str(&text, Path::new("c.toml")).unwrap();

@@ -9,6 +9,7 @@ pub mod field;
 pub mod hybrid;
 pub mod paper;
 pub mod raw;
+pub mod residual;
 pub mod wls;
 
 /// One magnetometer sample, tilt-compensated and with its context, as a
@@ -85,6 +86,7 @@ pub enum ModelState {
     Deviation5(deviation::DeviationCurve),
     Field(field::FieldModel),
     Hybrid(hybrid::HybridState),
+    Residual(residual::ResidualNet),
 }
 
 /// A saved model that does not fit the configuration.
@@ -109,6 +111,7 @@ impl ModelState {
             ModelState::Deviation5(_) => "deviation5",
             ModelState::Field(_) => "field",
             ModelState::Hybrid(_) => "hybrid",
+            ModelState::Residual(_) => "residual",
         }
     }
 }
@@ -141,7 +144,18 @@ pub fn restore(
         }
         (ModelKind::Field, ModelState::Field(m)) if m.config() == &cfg.field => Ok(Box::new(m)),
         (ModelKind::Field, ModelState::Field(_)) => Err(RestoreError::OtherSettings("field")),
-        (ModelKind::Hybrid, ModelState::Hybrid(h)) => Ok(Box::new(hybrid::Hybrid::restore(cfg, h)?)),
+        (ModelKind::Residual, ModelState::Residual(m)) if !m.is_valid() => {
+            Err(RestoreError::Invalid("residual"))
+        }
+        (ModelKind::Residual, ModelState::Residual(m)) if m.config() == &cfg.residual => {
+            Ok(Box::new(m))
+        }
+        (ModelKind::Residual, ModelState::Residual(_)) => {
+            Err(RestoreError::OtherSettings("residual"))
+        }
+        (ModelKind::Hybrid, ModelState::Hybrid(h)) => {
+            Ok(Box::new(hybrid::Hybrid::restore(cfg, h)?))
+        }
         (kind, saved) => Err(RestoreError::OtherModel {
             saved: saved.name(),
             configured: build(&crate::config::CompensatorConfig {
@@ -163,6 +177,7 @@ pub fn build(cfg: &crate::config::CompensatorConfig) -> Box<dyn Compensator> {
         }
         crate::config::ModelKind::Field => Box::new(field::FieldModel::new(&cfg.field)),
         crate::config::ModelKind::Hybrid => Box::new(hybrid::Hybrid::new(cfg)),
+        crate::config::ModelKind::Residual => Box::new(residual::ResidualNet::new(&cfg.residual)),
     }
 }
 
@@ -206,7 +221,10 @@ mod tests {
             let json = serde_json::to_string(&c.save()).unwrap();
             let back: ModelState = serde_json::from_str(&json).unwrap();
             assert_eq!(back.name(), c.name());
-            assert!(json.contains(&format!("\"model\":\"{}\"", c.name())), "{json:.80}");
+            assert!(
+                json.contains(&format!("\"model\":\"{}\"", c.name())),
+                "{json:.80}"
+            );
             let restored = restore(&cfg, back.clone()).unwrap();
             assert_eq!(restored.predict(&x), c.predict(&x), "{}", c.name());
             let other = *ModelKind::ALL.iter().find(|k| **k != kind).unwrap();
