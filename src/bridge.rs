@@ -13,6 +13,7 @@ use mavlink::MavHeader;
 
 use crate::align::{Attitude, AttitudeHistory, Lookup};
 use crate::angle;
+use crate::anomaly::{self, AnomalyDetector, Verdict};
 use crate::compensator::{self, CompInput, Compensator, Estimate};
 use crate::config::{Config, SendPolicy};
 use crate::gps::{GpsFail, GpsHealth, GpsState};
@@ -41,6 +42,8 @@ pub struct MagEvent {
     pub reference_rad: f64,
     pub gps: GpsState,
     pub trained: bool,
+    /// What the anomaly check made of this sample's field.
+    pub anomaly: Verdict,
 }
 
 /// What the core reports to an observer (replay's evaluator, the status line).
@@ -97,6 +100,12 @@ pub struct Counters {
     pub mag_skipped_invalid: u64,
     pub training_samples: u64,
     pub training_rejected: u64,
+    /// Samples with GPS healthy not trained on: their field was anomalous.
+    pub training_skipped_anomaly: u64,
+    /// Magnetometer samples whose variance was inflated, or whose heading
+    /// was withheld, for a magnetic anomaly.
+    pub anomaly_inflated: u64,
+    pub anomaly_stopped: u64,
     pub sent: u64,
     pub reboots: u32,
 }
@@ -182,6 +191,9 @@ pub struct Bridge {
     readiness: Readiness,
     denoisers: Option<[WaveletDenoiser; 3]>,
     fusion: HeadingFusion,
+    anomaly: AnomalyDetector,
+    /// The newest sample's field was anomalous beyond the stop margin: no heading.
+    anomaly_stop: bool,
     next_send_s: f64,
     sequence: u8,
     reset_counter: u8,
@@ -232,6 +244,8 @@ impl Bridge {
                 None
             },
             fusion: HeadingFusion::new(cfg.output.fusion_tau_s),
+            anomaly: AnomalyDetector::new(&cfg.anomaly),
+            anomaly_stop: false,
             next_send_s: f64::NEG_INFINITY,
             sequence: 0,
             reset_counter: 0,
@@ -622,9 +636,37 @@ impl Bridge {
             declination_rad: declination,
             earth_field_ned_mgauss: earth_ned,
         };
-        let compensated = self.model.predict(&x);
+        let mut compensated = self.model.predict(&x);
         let gps = self.gps.state();
-        let trained = gps == GpsState::Healthy;
+        let departure = earth_ned.and_then(|ned| {
+            let cal = self.model.calibration();
+            anomaly::departure(
+                p.field,
+                att.roll_rad,
+                att.pitch_rad,
+                self.current_a,
+                ned,
+                cal.as_ref(),
+            )
+        });
+        let verdict = self
+            .anomaly
+            .assess(p.t_s, departure, gps == GpsState::Healthy);
+        match verdict {
+            Verdict::Normal => {}
+            Verdict::Inflate {
+                extra_variance_rad2,
+            } => {
+                self.counters.anomaly_inflated += 1;
+                compensated.variance_rad2 += extra_variance_rad2;
+            }
+            Verdict::Stop => self.counters.anomaly_stopped += 1,
+        }
+        self.anomaly_stop = verdict == Verdict::Stop;
+        let trained = gps == GpsState::Healthy && verdict == Verdict::Normal;
+        if gps == GpsState::Healthy && !trained {
+            self.counters.training_skipped_anomaly += 1;
+        }
         if trained {
             let outcome = self.model.train(&x, att.yaw_rad);
             if outcome.accepted {
@@ -634,7 +676,11 @@ impl Bridge {
                 self.counters.training_rejected += 1;
             }
         }
-        self.fusion.update(p.t_s, &compensated, att.yaw_rad);
+        // A stopped sample's heading is not believed: the fusion keeps what
+        // it had, and nothing is sent until the field is normal again.
+        if !self.anomaly_stop {
+            self.fusion.update(p.t_s, &compensated, att.yaw_rad);
+        }
         obs.event(&Event::Mag(MagEvent {
             t_s: p.t_s,
             raw_rad: raw,
@@ -642,6 +688,7 @@ impl Bridge {
             reference_rad: att.yaw_rad,
             gps,
             trained,
+            anomaly: verdict,
         }));
     }
 
@@ -651,7 +698,7 @@ impl Bridge {
             SendPolicy::Always => true,
             SendPolicy::Outage => gps != GpsState::Healthy,
         };
-        if !wanted || self.readiness.verdict().is_err() {
+        if !wanted || self.readiness.verdict().is_err() || self.anomaly_stop {
             return;
         }
         let now = self.clock.now_s();

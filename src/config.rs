@@ -28,6 +28,7 @@ pub struct Config {
     pub output: OutputConfig,
     pub link: LinkConfig,
     pub state: StateConfig,
+    pub anomaly: crate::anomaly::AnomalyConfig,
 }
 
 /// Which magnetometer the bridge reads.
@@ -385,6 +386,7 @@ impl Config {
         self.compensator.field.validate()?;
         self.compensator.hybrid.validate()?;
         self.compensator.residual.validate()?;
+        self.anomaly.validate()?;
         let r = &self.readiness;
         check_range("readiness.min_samples", r.min_samples as f64, 1.0, 1e7)?;
         check_range("readiness.min_sectors", r.min_sectors as f64, 0.0, 12.0)?;

@@ -3,6 +3,8 @@
 //! over MAVLink when GPS is lost.
 //!
 //! # Layout
+//! - [`anomaly`]: a field that departs from the WMM and from what was learned: inflate
+//!   the variance, or stop sending heading.
 //! - [`angle`]: wrap, difference, circular mean, interpolation on the circle.
 //! - [`tlog`]: `.tlog` records (UNIX µs + raw MAVLink packet): frames, a resynchronising
 //!   streaming decoder and reader, writer.
@@ -35,6 +37,7 @@
 
 pub mod align;
 pub mod angle;
+pub mod anomaly;
 pub mod bridge;
 pub mod cli;
 pub mod compensator;

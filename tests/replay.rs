@@ -60,7 +60,11 @@ const GOLDEN: &[(&str, u64, u64, u64, u64, u64, u64)] = &[
         357,
         0,
     ),
-    ("copter-survey_seed1.tlog", 49800, 0, 0, 30000, 29495, 0),
+    // 631 samples fewer than before the anomaly check: with the paper model
+    // the field is uncorrected, and the current-dependent interference of
+    // the climbs takes it outside the band learned so far (inflated, not
+    // stopped, not trained on).
+    ("copter-survey_seed1.tlog", 49800, 0, 0, 30000, 28864, 0),
     ("figure8_seed1.tlog", 46200, 0, 0, 15000, 14749, 0),
     ("plane-orbit_seed1.tlog", 46200, 0, 0, 15000, 14749, 0),
 ];
