@@ -13,9 +13,11 @@
 //! r_I = I(B) − I_wmm             inclination error, rad
 //! ```
 //!
-//! While GPS is healthy and no anomaly is seen, the running mean `μ` and
-//! standard deviation `σ` of each are learned (what is normal for this
-//! vehicle and calibration: an uncalibrated field varies with heading). A
+//! While GPS is healthy and the field is within the stop margin, the running
+//! mean `μ` and standard deviation `σ` of each are learned (what is normal for this
+//! vehicle and calibration), per 30° sector of the field's heading: an
+//! uncorrected field's departure turns with the iron, so with heading; a
+//! sector with too few samples uses the band of all headings. A
 //! sample's excess is how far it lies outside the learned band,
 //! `e = |r − μ| − 3σ`, in percent of the magnitude and degrees of
 //! inclination.
@@ -36,8 +38,8 @@
 //! second) has forgotten the anomalous samples.
 //!
 //! Before `min_samples` have been learned the detector says nothing: what
-//! is normal is not known yet. After `relearn_after` anomalous samples in a
-//! row with GPS healthy, learning starts afresh: a lasting change (a new
+//! is normal is not known yet. After `relearn_after` samples in a row beyond
+//! the stop margin with GPS healthy, learning starts afresh: a lasting change (a new
 //! payload) is the new normal, not an anomaly forever.
 
 use serde::{Deserialize, Serialize};
@@ -71,7 +73,8 @@ pub struct AnomalyConfig {
     pub min_samples: u32,
     /// Length, in samples, of the running mean and variance.
     pub window: u32,
-    /// Anomalous samples in a row with GPS healthy after which they are learned.
+    /// Samples in a row beyond the stop margin with GPS healthy after which
+    /// learning starts afresh.
     pub relearn_after: u32,
 }
 
@@ -79,8 +82,8 @@ impl Default for AnomalyConfig {
     fn default() -> Self {
         AnomalyConfig {
             enabled: true,
-            inflate_margin_pct: 3.0,
-            inflate_margin_deg: 2.0,
+            inflate_margin_pct: 1.5,
+            inflate_margin_deg: 1.0,
             stop_margin_pct: 10.0,
             stop_margin_deg: 6.0,
             hold_s: 3.0,
@@ -134,6 +137,9 @@ pub struct Departure {
     pub inclination_rad: f64,
     /// `F_wmm / H_wmm`: how much a field error turns into heading error.
     pub total_over_horizontal: f64,
+    /// Magnetic heading of the (corrected) field: the normal band is learned
+    /// per heading sector.
+    pub heading_rad: f64,
 }
 
 /// The measured field (corrected by `cal` when given) against the Earth's
@@ -159,6 +165,7 @@ pub fn departure(
         magnitude_rel: measured / total - 1.0,
         inclination_rad: zv.atan2(xh.hypot(yh)) - d.atan2(horizontal),
         total_over_horizontal: total / horizontal,
+        heading_rad: (-yh).atan2(xh),
     };
     (horizontal > 1.0
         && dep.magnitude_rel.is_finite()
@@ -211,6 +218,25 @@ impl Running {
     }
 }
 
+/// The normal band of both departures.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct Band {
+    magnitude: Running,
+    inclination: Running,
+}
+
+impl Band {
+    fn push(&mut self, d: &Departure, window: u32) {
+        self.magnitude.push(d.magnitude_rel, window);
+        self.inclination.push(d.inclination_rad, window);
+    }
+}
+
+/// Heading sectors the band is learned in: an uncorrected field's departure
+/// from the WMM turns with the vehicle (the iron does), so it is mostly a
+/// function of heading.
+const SECTORS: usize = 12;
+
 /// Counts of what the detector judged.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct AnomalyCounters {
@@ -226,8 +252,9 @@ pub struct AnomalyCounters {
 #[derive(Debug, Clone)]
 pub struct AnomalyDetector {
     cfg: AnomalyConfig,
-    magnitude: Running,
-    inclination: Running,
+    /// Over all headings, and per `SECTORS` sector of heading.
+    all: Band,
+    sectors: [Band; SECTORS],
     anomalous_in_a_row: u32,
     /// Time of the last sample above the stop margin.
     stop_until_s: f64,
@@ -241,8 +268,8 @@ impl AnomalyDetector {
     pub fn new(cfg: &AnomalyConfig) -> AnomalyDetector {
         AnomalyDetector {
             cfg: cfg.clone(),
-            magnitude: Running::default(),
-            inclination: Running::default(),
+            all: Band::default(),
+            sectors: [Band::default(); SECTORS],
             anomalous_in_a_row: 0,
             stop_until_s: f64::NEG_INFINITY,
             inflate_until_s: f64::NEG_INFINITY,
@@ -257,7 +284,7 @@ impl AnomalyDetector {
 
     /// Whether enough has been learned to judge.
     pub fn armed(&self) -> bool {
-        self.cfg.enabled && self.magnitude.n >= u64::from(self.cfg.min_samples)
+        self.cfg.enabled && self.all.magnitude.n >= u64::from(self.cfg.min_samples)
     }
 
     /// The verdict for a sample at `t_s` (`None`: no field to compare, only
@@ -290,10 +317,16 @@ impl AnomalyDetector {
 
     fn judge(&mut self, t_s: f64, d: &Departure, learn: bool) {
         let armed = self.armed();
-        let dm = (d.magnitude_rel - self.magnitude.mean).abs();
-        let di = (d.inclination_rad - self.inclination.mean).abs();
-        let excess_pct = 100.0 * (dm - BAND_SIGMA * self.magnitude.sigma());
-        let excess_deg = (di - BAND_SIGMA * self.inclination.sigma()).to_degrees();
+        let sector = crate::angle::sector(d.heading_rad, SECTORS);
+        let per_sector = u64::from(self.cfg.min_samples).div_ceil(SECTORS as u64);
+        let band = match self.sectors.get(sector) {
+            Some(b) if b.magnitude.n >= per_sector => *b,
+            _ => self.all,
+        };
+        let dm = (d.magnitude_rel - band.magnitude.mean).abs();
+        let di = (d.inclination_rad - band.inclination.mean).abs();
+        let excess_pct = 100.0 * (dm - BAND_SIGMA * band.magnitude.sigma());
+        let excess_deg = (di - BAND_SIGMA * band.inclination.sigma()).to_degrees();
         let stop = excess_pct > self.cfg.stop_margin_pct || excess_deg > self.cfg.stop_margin_deg;
         let inflate =
             excess_pct > self.cfg.inflate_margin_pct || excess_deg > self.cfg.inflate_margin_deg;
@@ -316,19 +349,25 @@ impl AnomalyDetector {
         if !learn {
             return;
         }
-        if anomalous {
+        // With GPS healthy, what is merely inflated is learned: the band must
+        // grow to cover the vehicle's own manoeuvres (tilt, current), or the
+        // first minutes' narrow band would flag them forever.
+        if armed && stop {
             self.anomalous_in_a_row = self.anomalous_in_a_row.saturating_add(1);
             if self.anomalous_in_a_row < self.cfg.relearn_after {
                 return;
             }
             // Start learning afresh from this sample on.
             self.counters.relearned += 1;
-            self.magnitude = Running::default();
-            self.inclination = Running::default();
+            self.all = Band::default();
+            self.sectors = [Band::default(); SECTORS];
         }
         self.anomalous_in_a_row = 0;
-        self.magnitude.push(d.magnitude_rel, self.cfg.window);
-        self.inclination.push(d.inclination_rad, self.cfg.window);
+        let window = self.cfg.window;
+        self.all.push(d, window);
+        if let Some(b) = self.sectors.get_mut(sector) {
+            b.push(d, window.div_ceil(SECTORS as u32));
+        }
     }
 }
 

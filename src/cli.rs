@@ -73,6 +73,9 @@ pub enum Command {
         seed: u64,
         #[arg(long = "outage", value_name = "START:END", value_parser = replay::parse_window)]
         outages: Vec<(f64, f64)>,
+        /// A local field disturbance peaking at MG milligauss (north-east, 45° up).
+        #[arg(long = "anomaly", value_name = "START:END:MG", value_parser = sim::Anomaly::parse)]
+        anomalies: Vec<sim::Anomaly>,
         #[arg(long)]
         out: PathBuf,
     },
@@ -133,6 +136,7 @@ fn demo() -> anyhow::Result<()> {
         seconds: None,
         seed: 1,
         outages: vec![DEMO_OUTAGE],
+        anomalies: Vec::new(),
     };
     let mut w = TlogWriter::new(Vec::new());
     sim::simulate(&opts, &mut w).map_err(|e| anyhow!("simulator: {e}"))?;
@@ -264,6 +268,7 @@ fn simulate(
     seconds: Option<f64>,
     seed: u64,
     outages: Vec<(f64, f64)>,
+    anomalies: Vec<sim::Anomaly>,
     out: &Path,
 ) -> anyhow::Result<sim::SimSummary> {
     let opts = SimOptions {
@@ -271,6 +276,7 @@ fn simulate(
         seconds,
         seed,
         outages,
+        anomalies,
     };
     let tmp = out.with_extension("tlog.partial");
     let file = File::create(&tmp).with_context(|| tmp.display().to_string())?;
@@ -343,9 +349,10 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             seconds,
             seed,
             outages,
+            anomalies,
             out,
         } => {
-            let s = simulate(scenario, seconds, seed, outages, &out)?;
+            let s = simulate(scenario, seconds, seed, outages, anomalies, &out)?;
             println!("{}: {}", out.display(), serde_json::to_string(&s)?);
             Ok(())
         }

@@ -20,6 +20,7 @@ fn simulated(seconds: f64) -> Vec<(u64, Frame)> {
         seconds: Some(seconds),
         seed: 1,
         outages: Vec::new(),
+        anomalies: Vec::new(),
     };
     let mut w = TlogWriter::new(Vec::new());
     sim::simulate(&opts, &mut w).unwrap();

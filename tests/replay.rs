@@ -60,13 +60,14 @@ const GOLDEN: &[(&str, u64, u64, u64, u64, u64, u64)] = &[
         357,
         0,
     ),
-    // 631 samples fewer than before the anomaly check: with the paper model
-    // the field is uncorrected, and the current-dependent interference of
-    // the climbs takes it outside the band learned so far (inflated, not
-    // stopped, not trained on).
-    ("copter-survey_seed1.tlog", 49800, 0, 0, 30000, 28864, 0),
+    // Copter and plane train on fewer samples than before the anomaly check
+    // (29495, 14749): with the paper model the field is uncorrected, and the
+    // copter's current-dependent interference and the plane's banked turns
+    // take it outside the band learned so far: inflated (never stopped), so
+    // not trained on, until the band has learned them.
+    ("copter-survey_seed1.tlog", 49800, 0, 0, 30000, 28208, 0),
     ("figure8_seed1.tlog", 46200, 0, 0, 15000, 14749, 0),
-    ("plane-orbit_seed1.tlog", 46200, 0, 0, 15000, 14749, 0),
+    ("plane-orbit_seed1.tlog", 46200, 0, 0, 15000, 14303, 0),
 ];
 
 #[test]

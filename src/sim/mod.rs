@@ -67,6 +67,74 @@ pub struct SimOptions {
     pub seed: u64,
     /// GPS outage windows `(start, end)`, seconds from the first record.
     pub outages: Vec<(f64, f64)>,
+    /// Local field disturbances (a steel bridge, another vehicle).
+    pub anomalies: Vec<Anomaly>,
+}
+
+/// A local disturbance of the Earth's field: an extra field vector, fixed in
+/// NED, pointing north-east and up (`ANOMALY_DIRECTION_NED`), that rises and
+/// falls as `strength · sin²(π (t − start) / (end − start))` over the window
+/// (seconds of simulated time), like a vehicle passing under a steel bridge.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Anomaly {
+    pub start_s: f64,
+    pub end_s: f64,
+    /// Peak strength of the extra field, mG.
+    pub strength_mgauss: f64,
+}
+
+/// Unit direction of an anomaly's extra field: north-east, 45° up. Both
+/// its heading effect (east) and what makes it visible (magnitude and
+/// inclination) are there.
+pub const ANOMALY_DIRECTION_NED: [f64; 3] = [0.5, 0.5, -std::f64::consts::FRAC_1_SQRT_2];
+
+impl Anomaly {
+    /// The extra field at `t_s`, NED, mG.
+    fn field_ned_mg(&self, t_s: f64) -> Vector3<f64> {
+        if !(t_s >= self.start_s && t_s < self.end_s) {
+            return Vector3::zeros();
+        }
+        let phase = std::f64::consts::PI * (t_s - self.start_s) / (self.end_s - self.start_s);
+        Vector3::from(ANOMALY_DIRECTION_NED) * self.strength_mgauss * phase.sin().powi(2)
+    }
+
+    /// `START:END:MG` (seconds, seconds, milligauss).
+    ///
+    /// # Errors
+    /// A part that is not a number, or out of range.
+    pub fn parse(s: &str) -> Result<Anomaly, String> {
+        let parts: Vec<&str> = s.split(':').collect();
+        let [a, b, mg] = parts[..] else {
+            return Err(format!(
+                "{s:?}: expected START:END:MG (seconds, seconds, milligauss), e.g. 300:330:150"
+            ));
+        };
+        let num = |v: &str, what: &str| {
+            v.trim()
+                .parse::<f64>()
+                .map_err(|_| format!("{s:?}: {what} {v:?} is not a number"))
+        };
+        let an = Anomaly {
+            start_s: num(a, "START")?,
+            end_s: num(b, "END")?,
+            strength_mgauss: num(mg, "MG")?,
+        };
+        an.check().map_err(|reason| format!("{s:?}: {reason}"))?;
+        Ok(an)
+    }
+
+    fn check(&self) -> Result<(), &'static str> {
+        if !(self.start_s.is_finite() && self.end_s.is_finite() && self.start_s >= 0.0) {
+            return Err("START must be a finite number of seconds ≥ 0");
+        }
+        if self.end_s <= self.start_s {
+            return Err("END must be after START");
+        }
+        if !(0.0..=10_000.0).contains(&self.strength_mgauss) {
+            return Err("MG must be between 0 and 10000 milligauss");
+        }
+        Ok(())
+    }
 }
 
 /// What a run wrote and the truth behind it.
@@ -133,6 +201,7 @@ pub struct SimSummary {
     /// True battery current range, A; `None` where SYS_STATUS reports −1.
     pub current_a_range: Option<[f64; 2]>,
     pub outages: Vec<(f64, f64)>,
+    pub anomalies: Vec<Anomaly>,
     /// GPS_RAW_INT records with fix_type 1.
     pub gps_no_fix_records: u64,
 }
@@ -147,6 +216,14 @@ pub enum SimError {
         index: usize,
         start: f64,
         end: f64,
+        reason: &'static str,
+    },
+    #[error("anomalies[{index}] = {start}:{end}:{strength_mgauss}: {reason}")]
+    InvalidAnomaly {
+        index: usize,
+        start: f64,
+        end: f64,
+        strength_mgauss: f64,
         reason: &'static str,
     },
     #[error("start date of the scenario: {0}")]
@@ -199,6 +276,15 @@ fn validate(opts: &SimOptions) -> Result<f64, SimError> {
         if end <= start {
             return Err(bad("end must be after start"));
         }
+    }
+    for (index, a) in opts.anomalies.iter().enumerate() {
+        a.check().map_err(|reason| SimError::InvalidAnomaly {
+            index,
+            start: a.start_s,
+            end: a.end_s,
+            strength_mgauss: a.strength_mgauss,
+            reason,
+        })?;
     }
     Ok(seconds)
 }
@@ -490,7 +576,9 @@ fn run<W: Write>(
         if imu_s.due(tick) {
             let ts = rec.stamp(tick);
             let (acc, gyro) = imu.measure(&truth, &mut imu_rng);
-            let b_body = kinematics::body_to_ned(truth.euler_rad).transpose() * field.ned_mg;
+            let extra: Vector3<f64> = opts.anomalies.iter().map(|a| a.field_ned_mg(t_s)).sum();
+            let b_body =
+                kinematics::body_to_ned(truth.euler_rad).transpose() * (field.ned_mg + extra);
             let m = mag.measure(b_body, truth.current_a, &mut mag_rng);
             let mq = [
                 telemetry::to_i16(m.x),
@@ -558,6 +646,7 @@ fn run<W: Write>(
         accel_bias_mg: to_array(imu.accel_bias_mg),
         current_a_range: current_range,
         outages: opts.outages.clone(),
+        anomalies: opts.anomalies.clone(),
         gps_no_fix_records: no_fix,
     };
     Ok(summary)

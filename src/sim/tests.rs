@@ -13,6 +13,7 @@ fn opts(scenario: Scenario, seconds: Option<f64>, seed: u64) -> SimOptions {
         seconds,
         seed,
         outages: Vec::new(),
+        anomalies: Vec::new(),
     }
 }
 
@@ -756,4 +757,28 @@ fn explore() {
             );
         }
     }
+}
+
+#[test]
+fn an_anomaly_parses_is_checked_and_rises_and_falls_in_its_window() {
+    let a = Anomaly::parse("300:340:150").unwrap();
+    assert_eq!((a.start_s, a.end_s, a.strength_mgauss), (300.0, 340.0, 150.0));
+    for bad in ["300:340", "a:340:1", "340:300:1", "-1:3:1", "1:3:-5", "1:3:nan"] {
+        assert!(Anomaly::parse(bad).is_err(), "{bad}");
+    }
+    assert_eq!(a.field_ned_mg(299.9).norm(), 0.0);
+    assert!((a.field_ned_mg(320.0).norm() - 150.0).abs() < 1e-9);
+    assert!(a.field_ned_mg(302.0).norm() < 10.0);
+    assert_eq!(a.field_ned_mg(340.0).norm(), 0.0);
+    let mut o = opts(Scenario::CarLoop, Some(10.0), 1);
+    o.anomalies = vec![Anomaly {
+        start_s: 5.0,
+        end_s: 1.0,
+        strength_mgauss: 10.0,
+    }];
+    let mut w = TlogWriter::new(Vec::new());
+    assert!(matches!(
+        simulate(&o, &mut w),
+        Err(SimError::InvalidAnomaly { index: 0, .. })
+    ));
 }
