@@ -43,8 +43,7 @@ fn each_model_meets_its_outage_bound_on_the_simulated_logs() {
         ("paper", 1.2, 4.0, 8.0),
         ("deviation5", 1.1, 4.2, 6.0),
         ("field", 0.9, 1.3, 1.1),
-        // With the residual network as its second stage (0.91 / 0.69 / 0.75).
-        ("hybrid", 1.2, 1.0, 1.0),
+        ("hybrid", 1.2, 1.3, 1.0),
         ("residual", 1.1, 1.0, 0.9),
     ];
     for (model, car, copter, plane) in bounds {

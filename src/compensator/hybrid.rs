@@ -40,12 +40,15 @@ const KEY: &str = "compensator.hybrid";
 #[serde(rename_all = "snake_case")]
 pub enum ResidualKind {
     /// The paper's network (`[compensator.paper]`, gate opened).
+    #[default]
     Paper,
     /// The five-term deviation curve (`[compensator.deviation5]`, gate opened).
     Deviation5,
     /// The residual network (`[compensator.residual]`, gate opened): it also
-    /// sees tilt, current and the field's departure from the WMM.
-    #[default]
+    /// sees tilt, current and the field's departure from the WMM. Better
+    /// than `Paper` on the bundled copter, figure eight and codelever 1831
+    /// logs, much worse on the short shared SITL logs (README), so not the
+    /// default.
     Residual,
 }
 
