@@ -484,7 +484,7 @@ mod tests {
         };
         assert_eq!(
             bad.validate().unwrap_err().to_string(),
-            "anomaly.stop_margin_pct = 1: must be between 3 and 100"
+            "anomaly.stop_margin_pct = 1: must be between 1.5 and 100"
         );
     }
 }
