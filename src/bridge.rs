@@ -13,6 +13,7 @@ use mavlink::MavHeader;
 
 use crate::align::{Attitude, AttitudeHistory, Lookup};
 use crate::angle;
+use crate::anomaly::{self, AnomalyDetector, Verdict};
 use crate::compensator::{self, CompInput, Compensator, Estimate};
 use crate::config::{Config, SendPolicy};
 use crate::gps::{GpsFail, GpsHealth, GpsState};
@@ -41,6 +42,8 @@ pub struct MagEvent {
     pub reference_rad: f64,
     pub gps: GpsState,
     pub trained: bool,
+    /// What the anomaly check made of this sample's field.
+    pub anomaly: Verdict,
 }
 
 /// What the core reports to an observer (replay's evaluator, the status line).
@@ -117,6 +120,12 @@ pub struct Counters {
     pub mag_skipped_invalid: u64,
     pub training_samples: u64,
     pub training_rejected: u64,
+    /// Samples with GPS healthy not trained on: their field was anomalous.
+    pub training_skipped_anomaly: u64,
+    /// Magnetometer samples whose variance was inflated, or whose heading
+    /// was withheld, for a magnetic anomaly.
+    pub anomaly_inflated: u64,
+    pub anomaly_stopped: u64,
     pub sent: u64,
     pub reboots: u32,
     /// Magnetometer samples skipped because the field's magnitude is not a
@@ -170,6 +179,7 @@ struct HeadingFusion {
     fused_ms_rad2: f64,
     sample_ms_rad2: f64,
     last_trained_t_s: Option<f64>,
+    extra_variance_rad2: f64,
 }
 
 /// Memory of the fused/per-sample variance ratio, seconds.
@@ -193,6 +203,7 @@ impl HeadingFusion {
             fused_ms_rad2: 0.0,
             sample_ms_rad2: 0.0,
             last_trained_t_s: None,
+            extra_variance_rad2: 0.0,
         }
     }
 
@@ -207,7 +218,16 @@ impl HeadingFusion {
 
     /// `trained`: `attitude_yaw_rad` is the GPS-aided reference the model
     /// just trained on.
-    fn update(&mut self, t_s: f64, est: &Estimate, attitude_yaw_rad: f64, trained: bool) {
+    /// `extra_variance_rad2`: a systematic part (a field anomaly) that the
+    /// fusion cannot average away.
+    fn update(
+        &mut self,
+        t_s: f64,
+        est: &Estimate,
+        attitude_yaw_rad: f64,
+        trained: bool,
+        extra_variance_rad2: f64,
+    ) {
         let z = angle::diff(est.heading_rad, attitude_yaw_rad);
         if !z.is_finite() {
             return;
@@ -244,6 +264,7 @@ impl HeadingFusion {
         }
         self.last_t_s = self.last_t_s.max(t_s);
         self.variance_rad2 = est.variance_rad2;
+        self.extra_variance_rad2 = extra_variance_rad2;
     }
 
     fn reset(&mut self) {
@@ -264,7 +285,7 @@ impl HeadingFusion {
             .map_or(0.0, |t| (STALE_SIGMA_RAD_PER_S * (t_s - t).max(0.0)).powi(2));
         Some((
             angle::wrap_pi(attitude_yaw_rad + o + self.rate_rad_s * age),
-            self.variance_rad2 * self.variance_ratio() + drift + stale,
+            self.variance_rad2 * self.variance_ratio() + self.extra_variance_rad2 + drift + stale,
         ))
     }
 }
@@ -418,6 +439,9 @@ pub struct Bridge {
     readiness: Readiness,
     denoisers: Option<[WaveletDenoiser; 3]>,
     fusion: HeadingFusion,
+    anomaly: AnomalyDetector,
+    /// The newest sample's field was anomalous beyond the stop margin: no heading.
+    anomaly_stop: bool,
     next_send_s: f64,
     sequence: u8,
     reset_counter: u8,
@@ -475,6 +499,8 @@ impl Bridge {
                 None
             },
             fusion: HeadingFusion::new(cfg.output.fusion_tau_s),
+            anomaly: AnomalyDetector::new(&cfg.anomaly),
+            anomaly_stop: false,
             next_send_s: f64::NEG_INFINITY,
             sequence: 0,
             reset_counter: 0,
@@ -894,9 +920,41 @@ impl Bridge {
             declination_rad: declination,
             earth_field_ned_mgauss: earth_ned,
         };
-        let compensated = self.model.predict(&x);
+        let mut compensated = self.model.predict(&x);
         let gps = self.gps.state();
-        let reference = if gps == GpsState::Healthy {
+        let departure = earth_ned.and_then(|ned| {
+            let cal = self.model.calibration();
+            anomaly::departure(
+                p.field,
+                att.roll_rad,
+                att.pitch_rad,
+                self.current_a,
+                ned,
+                cal.as_ref(),
+            )
+        });
+        let verdict = self
+            .anomaly
+            .assess(p.t_s, departure, gps == GpsState::Healthy);
+        // The heading error an anomalous field can cause is not noise: it
+        // is added after the fusion, not averaged by it.
+        let mut anomaly_variance_rad2 = 0.0;
+        match verdict {
+            Verdict::Normal => {}
+            Verdict::Inflate {
+                extra_variance_rad2,
+            } => {
+                self.counters.anomaly_inflated += 1;
+                anomaly_variance_rad2 = extra_variance_rad2;
+            }
+            Verdict::Stop => self.counters.anomaly_stopped += 1,
+        }
+        self.anomaly_stop = verdict == Verdict::Stop;
+        let healthy = gps == GpsState::Healthy;
+        if healthy && verdict != Verdict::Normal {
+            self.counters.training_skipped_anomaly += 1;
+        }
+        let reference = if healthy && verdict == Verdict::Normal {
             self.training_reference(p.t_s, att.yaw_rad, &compensated, obs)
         } else {
             None
@@ -913,8 +971,18 @@ impl Bridge {
                 self.counters.training_rejected += 1;
             }
         }
-        self.fusion
-            .update(p.t_s, &compensated, att.yaw_rad, trained && outcome_accepted);
+        // A stopped sample's heading is not believed: the fusion keeps what
+        // it had, and nothing is sent until the field is normal again.
+        if !self.anomaly_stop {
+            self.fusion.update(
+                p.t_s,
+                &compensated,
+                att.yaw_rad,
+                trained && outcome_accepted,
+                anomaly_variance_rad2,
+            );
+        }
+        compensated.variance_rad2 += anomaly_variance_rad2;
         obs.event(&Event::Mag(MagEvent {
             t_s: p.t_s,
             raw_rad: raw,
@@ -922,6 +990,7 @@ impl Bridge {
             reference_rad: att.yaw_rad,
             gps,
             trained,
+            anomaly: verdict,
         }));
     }
 
@@ -1022,7 +1091,7 @@ impl Bridge {
             SendPolicy::Always => true,
             SendPolicy::Outage => gps != GpsState::Healthy,
         };
-        if !wanted || self.readiness.verdict().is_err() {
+        if !wanted || self.readiness.verdict().is_err() || self.anomaly_stop {
             return;
         }
         let now = self.clock.now_s();
@@ -1168,7 +1237,7 @@ mod tests {
                     heading_rad: angle::wrap_pi(truth + 0.5f64.to_radians() * rng.normal()),
                     variance_rad2: 0.5f64.to_radians().powi(2),
                 };
-                f.update(t, &est, att, false);
+                f.update(t, &est, att, false, 0.0);
             }
             let (yaw, var) = f.heading(t, att).unwrap();
             assert!(var > 0.0 && var.is_finite());
@@ -1208,7 +1277,7 @@ mod tests {
                 heading_rad: 1.0 + 1f64.to_radians() * rng.normal(),
                 variance_rad2: var,
             };
-            f.update(t, &est, 1.0, true);
+            f.update(t, &est, 1.0, true, 0.0);
         }
         // White noise of 1° averaged over 5 s of 10 Hz samples: about a tenth.
         let (_, v) = f.heading(300.0, 1.0).unwrap();

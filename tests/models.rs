@@ -44,6 +44,7 @@ fn each_model_meets_its_outage_bound_on_the_simulated_logs() {
         ("deviation5", 1.1, 4.2, 6.0),
         ("field", 0.9, 1.3, 1.1),
         ("hybrid", 1.2, 1.3, 1.0),
+        ("residual", 1.1, 1.0, 0.9),
     ];
     for (model, car, copter, plane) in bounds {
         for (name, bound) in [
@@ -64,6 +65,7 @@ fn field_calibration_recovers_the_simulators_hard_and_soft_iron() {
         seconds: None,
         seed: 3,
         outages: vec![],
+        anomalies: Vec::new(),
     };
     let mut w = TlogWriter::new(Vec::new());
     let truth = simulate(&opts, &mut w).unwrap();
@@ -152,7 +154,7 @@ fn time_train_and_predict() {
             (x, yaw)
         })
         .collect();
-    for model in ["raw", "paper", "deviation5", "field", "hybrid"] {
+    for model in ["raw", "paper", "deviation5", "field", "hybrid", "residual"] {
         let mut c = build(&config(model).compensator);
         let t0 = Instant::now();
         for (x, r) in &inputs {
