@@ -205,6 +205,18 @@ impl Group {
         self.theta.len()
     }
 
+    /// `H P Hᵀ`, from the upper triangle (P is symmetric).
+    fn quadratic(&self, h: &[f64]) -> f64 {
+        let n = self.n();
+        let mut q = 0.0;
+        for i in 0..n {
+            let row = &self.p[i * n..(i + 1) * n];
+            let off: f64 = row[i + 1..].iter().zip(&h[i + 1..]).map(|(p, x)| p * x).sum();
+            q += h[i] * (row[i] * h[i] + 2.0 * off);
+        }
+        q
+    }
+
     /// `P Hᵀ`.
     fn p_h(&self, h: &[f64]) -> Vec<f64> {
         let n = self.n();
@@ -388,7 +400,7 @@ impl ResidualNet {
         self.groups
             .iter()
             .zip(jac)
-            .map(|(g, h)| g.p_h(h).iter().zip(h).map(|(a, b)| a * b).sum::<f64>())
+            .map(|(g, h)| g.quadratic(h))
             .sum()
     }
 
@@ -424,8 +436,11 @@ impl ResidualNet {
             let n = g.n();
             for i in 0..n {
                 g.theta[i] += u[i] * nu / s;
-                for j in 0..n {
-                    g.p[i * n + j] -= u[i] * u[j] / s;
+                // One triangle, mirrored: P stays exactly symmetric.
+                for j in i..n {
+                    let v = g.p[i * n + j] - u[i] * u[j] / s;
+                    g.p[i * n + j] = v;
+                    g.p[j * n + i] = v;
                 }
                 let floor = P_FLOOR * g.p0;
                 if g.p[i * n + i] < floor {
