@@ -31,6 +31,7 @@ fn simulated(seconds: f64, seed: u64) -> Vec<(u64, Frame)> {
         seconds: Some(seconds),
         seed,
         outages: Vec::new(),
+        anomalies: Vec::new(),
     };
     let mut w = TlogWriter::new(Vec::new());
     if let Err(e) = sim::simulate(&opts, &mut w) {

@@ -237,7 +237,11 @@ impl HeadingFusion {
                 let dt = t_s - self.last_t_s;
                 let predicted = prev + self.rate_rad_s * dt;
                 let nu = angle::diff(z, predicted);
-                let alpha = 1.0 - (-dt / self.tau_s).exp();
+                // A sample with a systematic error on top (an anomaly)
+                // counts for less, by inverse variance.
+                let v = est.variance_rad2.max(1e-12);
+                let weight = v / (v + extra_variance_rad2.max(0.0));
+                let alpha = weight * (1.0 - (-dt / self.tau_s).exp());
                 let beta = 0.1 * alpha * alpha / (2.0 - alpha);
                 self.offset_rad = Some(angle::wrap_pi(predicted + alpha * nu));
                 self.rate_rad_s = (self.rate_rad_s + beta * nu / dt)
@@ -262,9 +266,17 @@ impl HeadingFusion {
             }
             self.last_trained_t_s = Some(t_s);
         }
+        // What an anomaly put into the offset leaves it with τ.
+        let kept = if self.tau_s > 0.0 && t_s > self.last_t_s {
+            self.extra_variance_rad2 * (-(t_s - self.last_t_s) / self.tau_s).exp()
+        } else if self.tau_s > 0.0 {
+            self.extra_variance_rad2
+        } else {
+            0.0
+        };
+        self.extra_variance_rad2 = extra_variance_rad2.max(kept);
         self.last_t_s = self.last_t_s.max(t_s);
         self.variance_rad2 = est.variance_rad2;
-        self.extra_variance_rad2 = extra_variance_rad2;
     }
 
     fn reset(&mut self) {

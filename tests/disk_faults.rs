@@ -29,6 +29,7 @@ fn simulated(seconds: f64, outages: Vec<(f64, f64)>) -> Vec<(u64, Frame)> {
         seconds: Some(seconds),
         seed: 1,
         outages,
+        anomalies: Vec::new(),
     };
     let mut w = TlogWriter::new(Vec::new());
     sim::simulate(&opts, &mut w).unwrap();

@@ -27,6 +27,7 @@ fn simulated() -> Vec<(u64, Frame)> {
         seconds: Some(270.0),
         seed: 1,
         outages: vec![OUTAGE],
+        anomalies: Vec::new(),
     };
     let mut w = TlogWriter::new(Vec::new());
     sim::simulate(&opts, &mut w).unwrap();
