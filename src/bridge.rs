@@ -954,9 +954,14 @@ impl Bridge {
         let Some(att) = self.latest_attitude else {
             return;
         };
-        // The newest attitude, carried to now with its yaw rate.
+        // The newest attitude, carried to now with its yaw rate; a rate no
+        // gyro measures (NaN, ±∞, beyond 2000°/s) carries nothing: the yaw
+        // goes out as it was at the ATTITUDE's time.
         let dt = (now - self.latest_attitude_t_s).clamp(0.0, self.cfg.input.max_attitude_age_s);
-        let yaw_now = angle::wrap_pi(att.yaw_rad + att.yaw_rate_rad_s * dt);
+        let rate = Some(att.yaw_rate_rad_s)
+            .filter(|r| r.abs() <= MAX_GYRO_RATE_RAD_S)
+            .unwrap_or(0.0);
+        let yaw_now = angle::wrap_pi(att.yaw_rad + rate * dt);
         let Some((yaw, var)) = self.fusion.heading(now, yaw_now) else {
             return;
         };
@@ -1003,6 +1008,9 @@ impl Bridge {
         self.reset_counter = self.reset_counter.wrapping_add(1);
     }
 }
+
+/// A gyro's full scale (2000°/s): a yaw rate beyond it is not a measurement.
+const MAX_GYRO_RATE_RAD_S: f64 = 34.9;
 
 /// Fastest a vehicle is taken to move between position reports (a fast
 /// fixed-wing), and what two reports of one place may differ by (GPS noise,
