@@ -71,7 +71,10 @@ pub enum Event {
         variance_rad2: f64,
     },
     /// Input the training gate refused (each is also counted in [`Counters`]).
-    Refused { t_s: f64, why: Refusal },
+    Refused {
+        t_s: f64,
+        why: Refusal,
+    },
 }
 
 /// Why the training gate refused a sample or a report.
@@ -289,7 +292,12 @@ impl ReferenceGuard {
     /// `yaw` and whose prediction (before training) is `predicted`; `None`
     /// while the reference is suspect or a step is being judged. A finished
     /// judgement is returned as `(step, followed)`.
-    fn reference(&mut self, t_s: f64, yaw: f64, predicted: f64) -> (Option<f64>, Option<(f64, bool)>) {
+    fn reference(
+        &mut self,
+        t_s: f64,
+        yaw: f64,
+        predicted: f64,
+    ) -> (Option<f64>, Option<(f64, bool)>) {
         if self.suspect(t_s) {
             return (None, None);
         }
@@ -652,9 +660,9 @@ impl Bridge {
             return;
         }
         let hold_s = self.cfg.input.max_attitude_age_s;
-        if let Some(jump) = self
-            .reference
-            .on_attitude(t_s, a.yaw_rad, a.euler_yaw_rate_rad_s, hold_s)
+        if let Some(jump) =
+            self.reference
+                .on_attitude(t_s, a.yaw_rad, a.euler_yaw_rate_rad_s, hold_s)
         {
             self.counters.attitude_jumps += 1;
             let ready = self.readiness.verdict().is_ok();
@@ -1212,7 +1220,11 @@ mod tests {
             g.on_attitude(0.0, deg(30.0), 0.0, 0.6);
             let jump = g.on_attitude(0.1, deg(120.0), 0.0, 0.6).unwrap();
             g.on_jump(jump, true);
-            let predicted = if model_agrees_with_new_yaw { deg(120.0) } else { deg(30.0) };
+            let predicted = if model_agrees_with_new_yaw {
+                deg(120.0)
+            } else {
+                deg(30.0)
+            };
             let mut verdict = None;
             for k in 0..ReferenceGuard::VOTES {
                 let (r, v) = g.reference(1.0 + k as f64 * 0.1, deg(120.0), predicted);

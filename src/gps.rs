@@ -263,8 +263,15 @@ mod props {
 
     #[derive(Debug, Clone)]
     enum Step {
-        Report { dt_s: f64, report: GpsReport, forced: bool },
-        Time { dt_s: f64, forced: bool },
+        Report {
+            dt_s: f64,
+            report: GpsReport,
+            forced: bool,
+        },
+        Time {
+            dt_s: f64,
+            forced: bool,
+        },
     }
 
     fn report() -> impl Strategy<Value = GpsReport> {
@@ -283,17 +290,19 @@ mod props {
             prop::option::of(float()),
             prop::option::of(float()),
         )
-            .prop_map(|(fix_type, satellites, hdop, h_acc_m, vel_acc_m_s)| GpsReport {
-                boot_s: None,
-                fix_type,
-                satellites,
-                hdop,
-                h_acc_m,
-                vel_acc_m_s,
-                lat_deg: 0.0,
-                lon_deg: 0.0,
-                alt_m: 0.0,
-            })
+            .prop_map(
+                |(fix_type, satellites, hdop, h_acc_m, vel_acc_m_s)| GpsReport {
+                    boot_s: None,
+                    fix_type,
+                    satellites,
+                    hdop,
+                    h_acc_m,
+                    vel_acc_m_s,
+                    lat_deg: 0.0,
+                    lon_deg: 0.0,
+                    alt_m: 0.0,
+                },
+            )
     }
 
     fn step() -> impl Strategy<Value = Step> {

@@ -47,8 +47,9 @@ fn config_regressions() {
 /// panics on good input is caught here, not only under the fuzzer.
 #[test]
 fn the_harnesses_pass_on_good_input() {
-    let log = std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("sitl-logs/car-loop_seed1.tlog"))
-        .unwrap();
+    let log =
+        std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("sitl-logs/car-loop_seed1.tlog"))
+            .unwrap();
     let slice = &log[..60_000];
     harness::tlog(&[]);
     harness::tlog(slice);

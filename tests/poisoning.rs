@@ -13,8 +13,8 @@ use std::f32::consts::PI;
 use std::path::{Path, PathBuf};
 
 use magbridge::config::Config;
-use magbridge::report::Report;
 use magbridge::replay::{replay, ReplayOptions};
+use magbridge::report::Report;
 use magbridge::tlog::{Frame, TlogReader, TlogWriter};
 use mavlink::dialects::ardupilotmega::MavMessage;
 
@@ -38,7 +38,11 @@ fn wrap(a: f32) -> f32 {
 
 /// Copies the clean log through `poison(log_s, message)`; a message it
 /// changes is re-encoded, every other record is copied byte for byte.
-fn poisoned(dir: &Path, name: &str, mut poison: impl FnMut(f64, &mut MavMessage) -> bool) -> PathBuf {
+fn poisoned(
+    dir: &Path,
+    name: &str,
+    mut poison: impl FnMut(f64, &mut MavMessage) -> bool,
+) -> PathBuf {
     let bytes = std::fs::read(bundled("car-loop_seed1.tlog")).unwrap();
     let mut w = TlogWriter::new(Vec::new());
     let mut first = None;
@@ -81,7 +85,11 @@ fn run(model: &str, log: &Path) -> Report {
 fn scores(r: &Report) -> (f64, f64, f64) {
     let s = r.sent_heading_error_deg.summary;
     (
-        r.heading_error_deg.compensated.outage.rms.unwrap_or(f64::INFINITY),
+        r.heading_error_deg
+            .compensated
+            .outage
+            .rms
+            .unwrap_or(f64::INFINITY),
         s.rms.unwrap_or(f64::INFINITY),
         s.max_abs.unwrap_or(f64::INFINITY),
     )
@@ -186,7 +194,11 @@ fn check_model(model: &str) {
     eprintln!("{model} clean: compensated {c_comp:.2}°, sent {c_rms:.2}° RMS / {c_max:.2}° max");
     let mut failures = Vec::new();
     for (name, poison) in POISONS {
-        let log = poisoned(dir.path(), &format!("{}.tlog", name.replace(' ', "_")), poison);
+        let log = poisoned(
+            dir.path(),
+            &format!("{}.tlog", name.replace(' ', "_")),
+            poison,
+        );
         let r = run(model, &log);
         let (comp, rms, max) = scores(&r);
         let c = &r.counters;
@@ -203,19 +215,36 @@ fn check_model(model: &str) {
             c.training_skipped_gps_jump,
             c.training_samples,
         );
-        if !(comp <= c_comp + RMS_WORSE_DEG && rms <= c_rms + RMS_WORSE_DEG && max <= c_max + MAX_WORSE_DEG) {
+        if !(comp <= c_comp + RMS_WORSE_DEG
+            && rms <= c_rms + RMS_WORSE_DEG
+            && max <= c_max + MAX_WORSE_DEG)
+        {
             failures.push(format!(
                 "{name}: compensated {comp:.2}° (clean {c_comp:.2}°), sent {rms:.2}° / {max:.2}° (clean {c_rms:.2}° / {c_max:.2}°)"
             ));
         }
         // What was refused is counted, poison by poison.
         match name {
-            "attitude glitches" => assert!(c.attitude_jumps >= 30 && c.training_skipped_attitude_jump > 0, "{c:?}"),
-            "90° yaw step" => assert_eq!((c.attitude_jumps, c.reference_steps_ignored), (1, 1), "{c:?}"),
+            "attitude glitches" => assert!(
+                c.attitude_jumps >= 30 && c.training_skipped_attitude_jump > 0,
+                "{c:?}"
+            ),
+            "90° yaw step" => assert_eq!(
+                (c.attitude_jumps, c.reference_steps_ignored),
+                (1, 1),
+                "{c:?}"
+            ),
             "compass reads zero" => assert!(c.mag_skipped_implausible_field >= 290, "{c:?}"),
-            _ => assert!(c.gps_position_jumps > 0 && c.training_skipped_gps_jump > 0, "{c:?}"),
+            _ => assert!(
+                c.gps_position_jumps > 0 && c.training_skipped_gps_jump > 0,
+                "{c:?}"
+            ),
         }
-        assert!(r.sent_heading_error_deg.summary.n >= 1190, "{name}: {:?}", r.sent_heading_error_deg.summary);
+        assert!(
+            r.sent_heading_error_deg.summary.n >= 1190,
+            "{name}: {:?}",
+            r.sent_heading_error_deg.summary
+        );
     }
     assert!(failures.is_empty(), "{model}: {failures:#?}");
 }

@@ -102,9 +102,27 @@ pub fn config(data: &[u8]) {
             };
             for k in 0..40u32 {
                 let recv = T0_US + u64::from(k) * 100_000;
-                b.handle(recv, &ap, &heartbeat(MavType::MAV_TYPE_GROUND_ROVER), &mut out, &mut NoObserver);
-                b.handle(recv, &ap, &attitude(k * 100, 0.01 * k as f32), &mut out, &mut NoObserver);
-                b.handle(recv, &ap, &raw_imu(u64::from(k) * 100_000 + 1, [200, 30, 400]), &mut out, &mut NoObserver);
+                b.handle(
+                    recv,
+                    &ap,
+                    &heartbeat(MavType::MAV_TYPE_GROUND_ROVER),
+                    &mut out,
+                    &mut NoObserver,
+                );
+                b.handle(
+                    recv,
+                    &ap,
+                    &attitude(k * 100, 0.01 * k as f32),
+                    &mut out,
+                    &mut NoObserver,
+                );
+                b.handle(
+                    recv,
+                    &ap,
+                    &raw_imu(u64::from(k) * 100_000 + 1, [200, 30, 400]),
+                    &mut out,
+                    &mut NoObserver,
+                );
                 check_sent(&out);
                 out.clear();
             }
@@ -150,7 +168,11 @@ pub fn core(data: &[u8]) -> usize {
         if next >= base.len() && u.is_empty() && held.is_none() {
             break;
         }
-        let op: u8 = if u.is_empty() { 0 } else { u.int_in_range(0..=9).unwrap_or(0) };
+        let op: u8 = if u.is_empty() {
+            0
+        } else {
+            u.int_in_range(0..=9).unwrap_or(0)
+        };
         let item = match op {
             // Drop the next base message.
             1 => {
@@ -165,7 +187,9 @@ pub fn core(data: &[u8]) -> usize {
                 None
             }
             4 => {
-                let Some(mut m) = base.get(next).cloned() else { continue };
+                let Some(mut m) = base.get(next).cloned() else {
+                    continue;
+                };
                 next += 1;
                 if nasty_field(&mut u, &mut m.2).is_err() {
                     continue;
@@ -173,17 +197,21 @@ pub fn core(data: &[u8]) -> usize {
                 Some(m)
             }
             5 => {
-                recv_shift = recv_shift.saturating_add(u.int_in_range(-100_000_000i64..=100_000_000).unwrap_or(0));
+                recv_shift = recv_shift
+                    .saturating_add(u.int_in_range(-100_000_000i64..=100_000_000).unwrap_or(0));
                 None
             }
             6 => {
-                boot_shift_us = boot_shift_us.saturating_add(u.int_in_range(-10_000_000i64..=10_000_000).unwrap_or(0));
+                boot_shift_us = boot_shift_us
+                    .saturating_add(u.int_in_range(-10_000_000i64..=10_000_000).unwrap_or(0));
                 None
             }
             7 | 8 => {
                 let t = last.as_ref().map_or(T0_US, |l| l.0);
                 let dt = u.int_in_range(0u64..=2_000_000).unwrap_or(0);
-                let Ok((header, msg)) = synthetic(&mut u) else { continue };
+                let Ok((header, msg)) = synthetic(&mut u) else {
+                    continue;
+                };
                 Some((t.saturating_add(dt), header, msg))
             }
             _ => {
@@ -264,7 +292,9 @@ fn check_sent(out: &[Outgoing]) {
                 "covariance sent {:?}",
                 v.covariance
             );
-            assert!([v.x, v.y, v.z, v.roll, v.pitch].iter().all(|f| f.is_finite()));
+            assert!([v.x, v.y, v.z, v.roll, v.pitch]
+                .iter()
+                .all(|f| f.is_finite()));
         }
     }
 }
@@ -511,7 +541,9 @@ fn shift_boot_time(msg: &mut MavMessage, us: i64) {
         MavMessage::SCALED_IMU2(m) => m.time_boot_ms = m.time_boot_ms.wrapping_add_signed(ms),
         MavMessage::HIGHRES_IMU(m) => m.time_usec = m.time_usec.wrapping_add_signed(us),
         MavMessage::GPS_RAW_INT(g) => g.time_usec = g.time_usec.wrapping_add_signed(us),
-        MavMessage::GLOBAL_POSITION_INT(p) => p.time_boot_ms = p.time_boot_ms.wrapping_add_signed(ms),
+        MavMessage::GLOBAL_POSITION_INT(p) => {
+            p.time_boot_ms = p.time_boot_ms.wrapping_add_signed(ms)
+        }
         _ => {}
     }
 }
