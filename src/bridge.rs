@@ -74,7 +74,10 @@ pub enum Event {
         variance_rad2: f64,
     },
     /// Input the training gate refused (each is also counted in [`Counters`]).
-    Refused { t_s: f64, why: Refusal },
+    Refused {
+        t_s: f64,
+        why: Refusal,
+    },
 }
 
 /// Why the training gate refused a sample or a report.
@@ -397,7 +400,12 @@ impl ReferenceGuard {
     /// `yaw` and whose prediction (before training) is `predicted`; `None`
     /// while the reference is suspect or a step is being judged. A finished
     /// judgement is returned as `(step, followed)`.
-    fn reference(&mut self, t_s: f64, yaw: f64, predicted: f64) -> (Option<f64>, Option<(f64, bool)>) {
+    fn reference(
+        &mut self,
+        t_s: f64,
+        yaw: f64,
+        predicted: f64,
+    ) -> (Option<f64>, Option<(f64, bool)>) {
         if self.suspect(t_s) {
             return (None, None);
         }
@@ -765,9 +773,9 @@ impl Bridge {
             return;
         }
         let hold_s = self.cfg.input.max_attitude_age_s;
-        if let Some(jump) = self
-            .reference
-            .on_attitude(t_s, a.yaw_rad, a.euler_yaw_rate_rad_s, hold_s)
+        if let Some(jump) =
+            self.reference
+                .on_attitude(t_s, a.yaw_rad, a.euler_yaw_rate_rad_s, hold_s)
         {
             self.counters.attitude_jumps += 1;
             let ready = self.readiness.verdict().is_ok();
@@ -1113,9 +1121,14 @@ impl Bridge {
         let Some(att) = self.latest_attitude else {
             return;
         };
-        // The newest attitude, carried to now with its yaw rate.
+        // The newest attitude, carried to now with its yaw rate; a rate no
+        // gyro measures (NaN, ±∞, beyond 2000°/s) carries nothing: the yaw
+        // goes out as it was at the ATTITUDE's time.
         let dt = (now - self.latest_attitude_t_s).clamp(0.0, self.cfg.input.max_attitude_age_s);
-        let yaw_now = angle::wrap_pi(att.yaw_rad + att.yaw_rate_rad_s * dt);
+        let rate = Some(att.yaw_rate_rad_s)
+            .filter(|r| r.abs() <= MAX_GYRO_RATE_RAD_S)
+            .unwrap_or(0.0);
+        let yaw_now = angle::wrap_pi(att.yaw_rad + rate * dt);
         let Some((yaw, var)) = self.fusion.heading(now, yaw_now) else {
             return;
         };
@@ -1162,6 +1175,9 @@ impl Bridge {
         self.reset_counter = self.reset_counter.wrapping_add(1);
     }
 }
+
+/// A gyro's full scale (2000°/s): a yaw rate beyond it is not a measurement.
+const MAX_GYRO_RATE_RAD_S: f64 = 34.9;
 
 /// Fastest a vehicle is taken to move between position reports (a fast
 /// fixed-wing), and what two reports of one place may differ by (GPS noise,
@@ -1430,7 +1446,11 @@ mod tests {
             g.on_attitude(0.0, deg(30.0), 0.0, 0.6);
             let jump = g.on_attitude(0.1, deg(120.0), 0.0, 0.6).unwrap();
             g.on_jump(jump, true);
-            let predicted = if model_agrees_with_new_yaw { deg(120.0) } else { deg(30.0) };
+            let predicted = if model_agrees_with_new_yaw {
+                deg(120.0)
+            } else {
+                deg(30.0)
+            };
             let mut verdict = None;
             for k in 0..ReferenceGuard::VOTES {
                 let (r, v) = g.reference(1.0 + k as f64 * 0.1, deg(120.0), predicted);
