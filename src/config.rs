@@ -114,11 +114,13 @@ pub enum ModelKind {
     /// The raw heading, uncompensated (a baseline).
     Raw,
     /// The paper's network: heading in, heading out, trained by a global EKF.
-    #[default]
     Paper,
     /// The classical five-term deviation curve, fitted by recursive least squares.
     Deviation5,
-    /// Online 3-D field calibration (hard, soft iron, current) against the WMM field.
+    /// Online 3-D field calibration (hard, soft iron, current) against the
+    /// WMM field: the default, best in `magbridge evaluate` over the bundled
+    /// and the shared logs (README, Accuracy).
+    #[default]
     Field,
     /// The field calibration, then a heading-residual model on what it leaves.
     Hybrid,

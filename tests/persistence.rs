@@ -130,7 +130,7 @@ fn a_state_for_another_model_or_version_is_refused() {
     let mut cfg = Config::embedded();
     cfg.compensator.model = magbridge::config::ModelKind::Raw;
     let e = Bridge::restore(&cfg, trained()).err().unwrap().to_string();
-    assert!(e.contains("paper") && e.contains("raw"), "{e}");
+    assert!(e.contains("field") && e.contains("raw"), "{e}");
     let mut st = trained();
     st.version = 0;
     assert!(Bridge::restore(&Config::embedded(), st).is_err());

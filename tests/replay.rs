@@ -37,7 +37,7 @@ const GOLDEN: &[(&str, u64, u64, u64, u64, u64, u64)] = &[
         315,
         4,
         526,
-        120,
+        121,
         0,
     ),
     ("car-loop_seed1.tlog", 25200, 0, 0, 6000, 5899, 0),
@@ -48,7 +48,7 @@ const GOLDEN: &[(&str, u64, u64, u64, u64, u64, u64)] = &[
         0,
         0,
         662,
-        484,
+        406,
         0,
     ),
     (
@@ -60,14 +60,14 @@ const GOLDEN: &[(&str, u64, u64, u64, u64, u64, u64)] = &[
         357,
         0,
     ),
-    // Copter and plane train on fewer samples than before the anomaly check
-    // (29495, 14749): with the paper model the field is uncorrected, and the
-    // copter's current-dependent interference and the plane's banked turns
-    // take it outside the band learned so far: inflated (never stopped), so
-    // not trained on, until the band has learned them.
-    ("copter-survey_seed1.tlog", 49800, 0, 0, 30000, 28208, 0),
+    // The default model is `field`: its calibrated field keeps the copter's
+    // current interference and the plane's banked turns inside the anomaly
+    // band (with `paper`, the uncorrected field left it: 28208 and 14303
+    // trained). Its own χ² gate refuses more of the codelever copter's
+    // tumbling first minutes than the paper net did (406, paper 484).
+    ("copter-survey_seed1.tlog", 49800, 0, 0, 30000, 29495, 0),
     ("figure8_seed1.tlog", 46200, 0, 0, 15000, 14749, 0),
-    ("plane-orbit_seed1.tlog", 46200, 0, 0, 15000, 14303, 0),
+    ("plane-orbit_seed1.tlog", 46200, 0, 0, 15000, 14749, 0),
 ];
 
 #[test]
