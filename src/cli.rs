@@ -138,10 +138,7 @@ fn demo() -> anyhow::Result<()> {
         outages: vec![DEMO_OUTAGE],
         anomalies: Vec::new(),
     };
-    let mut w = TlogWriter::new(Vec::new());
-    sim::simulate(&opts, &mut w).map_err(|e| anyhow!("simulator: {e}"))?;
-    let bytes = w.finish().context("simulator")?;
-    let records = crate::live::standin::records_from_tlog(&bytes);
+    let records = sim::records(&opts).map_err(|e| anyhow!("simulator: {e}"))?;
     let mut cfg = Config::embedded();
     cfg.output.switch_source_set = true;
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -149,32 +146,22 @@ fn demo() -> anyhow::Result<()> {
         .enable_all()
         .build()
         .context("cannot start the async runtime")?;
-    let (report, summary) = rt.block_on(async {
-        let (standin, addr) = crate::live::standin::Standin::bind(records)
-            .await
-            .context("stand-in autopilot")?;
-        println!(
-            "magbridge demo: a simulated ArduPilot rover (car loop, 600 s, GPS lost {}–{} s) \
-             plays over UDP {addr} at {DEMO_SPEED}× real time; `magbridge run` talks to it\n",
-            DEMO_OUTAGE.0, DEMO_OUTAGE.1
-        );
-        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let url = format!("udpout:{addr}");
-        let bridge = tokio::spawn(async move {
-            crate::live::run(cfg, &url, async {
-                let _ = stop_rx.await;
-            })
-            .await
-        });
-        let sopts = crate::live::standin::StandinOptions {
-            speed: DEMO_SPEED,
-            ..Default::default()
-        };
-        let report = standin.play(&sopts).await.context("stand-in autopilot")?;
-        let _ = stop_tx.send(());
-        let summary = bridge.await.context("bridge task")??;
-        anyhow::Ok((report, summary))
-    })?;
+    let sopts = crate::live::standin::StandinOptions {
+        speed: DEMO_SPEED,
+        ..Default::default()
+    };
+    let (report, summary) = rt.block_on(crate::live::standin::play_to_run(
+        records,
+        cfg,
+        &sopts,
+        |addr| {
+            println!(
+                "magbridge demo: a simulated ArduPilot rover (car loop, 600 s, GPS lost {}–{} s) \
+                 plays over UDP {addr} at {DEMO_SPEED}× real time; `magbridge run` talks to it\n",
+                DEMO_OUTAGE.0, DEMO_OUTAGE.1
+            )
+        },
+    ))?;
     print!("{}", demo_summary(&report, &summary));
     Ok(())
 }

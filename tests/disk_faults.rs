@@ -14,12 +14,12 @@ use std::time::Duration;
 
 use magbridge::bridge::{Bridge, NoObserver};
 use magbridge::config::Config;
-use magbridge::live::standin::{records_from_tlog, Standin, StandinOptions, StandinReport};
+use magbridge::live::standin::{Standin, StandinOptions, StandinReport};
 use magbridge::live::{self, RunSummary};
 use magbridge::rng::SplitMix64;
 use magbridge::sim::{self, Scenario, SimOptions};
 use magbridge::state::{FileWriter, StateStore, STATE_FILE};
-use magbridge::tlog::{Frame, TlogWriter};
+use magbridge::tlog::Frame;
 
 const OUTAGE: (f64, f64) = (200.0, 250.0);
 
@@ -31,9 +31,7 @@ fn simulated(seconds: f64, outages: Vec<(f64, f64)>) -> Vec<(u64, Frame)> {
         outages,
         anomalies: Vec::new(),
     };
-    let mut w = TlogWriter::new(Vec::new());
-    sim::simulate(&opts, &mut w).unwrap();
-    records_from_tlog(&w.finish().unwrap())
+    sim::records(&opts).unwrap()
 }
 
 /// Writes for real, except that saves number `fail.0..fail.1` (counted from

@@ -7,11 +7,11 @@
 
 use magbridge::config::Config;
 use magbridge::live::standin::{
-    records_from_tlog, Spoofer, Standin, StandinOptions, StandinReport,
+    play_to_run, Spoofer, Standin, StandinOptions, StandinReport,
 };
 use magbridge::live::{self, RunSummary};
 use magbridge::sim::{self, Scenario, SimOptions};
-use magbridge::tlog::{Frame, TlogWriter};
+use magbridge::tlog::Frame;
 
 const OUTAGE: (f64, f64) = (200.0, 250.0);
 
@@ -29,9 +29,7 @@ fn simulated() -> Vec<(u64, Frame)> {
         outages: vec![OUTAGE],
         anomalies: Vec::new(),
     };
-    let mut w = TlogWriter::new(Vec::new());
-    sim::simulate(&opts, &mut w).unwrap();
-    records_from_tlog(&w.finish().unwrap())
+    sim::records(&opts).unwrap()
 }
 
 /// A config whose key file is written into `dir`.
@@ -47,18 +45,10 @@ fn signed_config(dir: &std::path::Path, require: bool) -> Config {
 }
 
 async fn play(cfg: Config, opts: StandinOptions) -> (StandinReport, RunSummary) {
-    let (standin, addr) = Standin::bind(simulated()).await.unwrap();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let url = format!("udpout:{addr}");
-    let bridge = tokio::spawn(async move {
-        live::run(cfg, &url, async {
-            let _ = stop_rx.await;
-        })
-        .await
-    });
-    let report = standin.play(&opts).await.unwrap();
-    stop_tx.send(()).unwrap();
-    (report, bridge.await.unwrap().unwrap())
+    match play_to_run(simulated(), cfg, &opts, |_| {}).await {
+        Ok(r) => r,
+        Err(e) => panic!("{e}"),
+    }
 }
 
 fn spoofing(system_id: u8, component_id: u8, signing: Option<([u8; 32], u8)>) -> StandinOptions {

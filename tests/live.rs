@@ -6,10 +6,10 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use magbridge::config::Config;
-use magbridge::live::standin::{records_from_tlog, Standin, StandinOptions, StandinReport};
-use magbridge::live::{self, RunSummary};
+use magbridge::live::standin::{play_to_run, StandinOptions, StandinReport};
+use magbridge::live::RunSummary;
 use magbridge::sim::{self, Scenario, SimOptions};
-use magbridge::tlog::{Frame, TlogWriter};
+use magbridge::tlog::Frame;
 
 fn simulated(seconds: f64, outages: Vec<(f64, f64)>) -> Vec<(u64, Frame)> {
     let opts = SimOptions {
@@ -19,9 +19,7 @@ fn simulated(seconds: f64, outages: Vec<(f64, f64)>) -> Vec<(u64, Frame)> {
         outages,
         anomalies: Vec::new(),
     };
-    let mut w = TlogWriter::new(Vec::new());
-    sim::simulate(&opts, &mut w).unwrap();
-    records_from_tlog(&w.finish().unwrap())
+    sim::records(&opts).unwrap()
 }
 
 /// Plays `records` to a real `run` and returns what each side saw.
@@ -30,19 +28,10 @@ async fn play(
     cfg: Config,
     opts: StandinOptions,
 ) -> (StandinReport, RunSummary) {
-    let (standin, addr) = Standin::bind(records).await.unwrap();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let url = format!("udpout:{addr}");
-    let bridge = tokio::spawn(async move {
-        live::run(cfg, &url, async {
-            let _ = stop_rx.await;
-        })
-        .await
-    });
-    let report = standin.play(&opts).await.unwrap();
-    stop_tx.send(()).unwrap();
-    let summary = bridge.await.unwrap().unwrap();
-    (report, summary)
+    match play_to_run(records, cfg, &opts, |_| {}).await {
+        Ok(r) => r,
+        Err(e) => panic!("{e}"),
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -7,12 +7,12 @@ use std::time::{Duration, Instant};
 
 use magbridge::bridge::{Bridge, Event, Observer};
 use magbridge::config::Config;
-use magbridge::live::standin::{records_from_tlog, Standin, StandinOptions, StandinReport};
-use magbridge::live::{self, RunSummary};
+use magbridge::live::standin::{play_to_run, Standin, StandinOptions, StandinReport};
+use magbridge::live::RunSummary;
 use magbridge::sim::{self, Scenario, SimOptions};
 use magbridge::state::{BridgeState, StateStore, STATE_FILE};
 use magbridge::telemetry::CompassId;
-use magbridge::tlog::{Frame, TlogWriter};
+use magbridge::tlog::Frame;
 
 fn simulated(seconds: f64) -> Vec<(u64, Frame)> {
     let opts = SimOptions {
@@ -22,9 +22,7 @@ fn simulated(seconds: f64) -> Vec<(u64, Frame)> {
         outages: Vec::new(),
         anomalies: Vec::new(),
     };
-    let mut w = TlogWriter::new(Vec::new());
-    sim::simulate(&opts, &mut w).unwrap();
-    records_from_tlog(&w.finish().unwrap())
+    sim::records(&opts).unwrap()
 }
 
 /// GPS_RAW_INT (24) and GLOBAL_POSITION_INT (33) removed: the bridge never
@@ -40,19 +38,10 @@ async fn play(
     cfg: Config,
     opts: StandinOptions,
 ) -> (StandinReport, RunSummary) {
-    let (standin, addr) = Standin::bind(records).await.unwrap();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let url = format!("udpout:{addr}");
-    let bridge = tokio::spawn(async move {
-        live::run(cfg, &url, async {
-            let _ = stop_rx.await;
-        })
-        .await
-    });
-    let report = standin.play(&opts).await.unwrap();
-    stop_tx.send(()).unwrap();
-    let summary = bridge.await.unwrap().unwrap();
-    (report, summary)
+    match play_to_run(records, cfg, &opts, |_| {}).await {
+        Ok(r) => r,
+        Err(e) => panic!("{e}"),
+    }
 }
 
 /// Feeds records to a core, counting the headings it sends and when.

@@ -158,6 +158,45 @@ pub fn records_from_tlog(bytes: &[u8]) -> Vec<(u64, Frame)> {
     out
 }
 
+/// What went wrong in [`play_to_run`].
+#[derive(Debug, thiserror::Error)]
+pub enum PlayError {
+    #[error("stand-in autopilot: {0}")]
+    Standin(#[from] std::io::Error),
+    #[error("bridge: {0}")]
+    Bridge(#[from] crate::live::LiveError),
+    #[error("bridge task: {0}")]
+    Task(#[from] tokio::task::JoinError),
+}
+
+/// Plays `records` to a real [`crate::live::run`] on loopback: binds the
+/// stand-in, tells `on_bound` where, starts the bridge on `udpout:` to it,
+/// plays, stops the bridge, and returns what each side saw.
+///
+/// # Errors
+/// The stand-in's socket fails, or the bridge does not start or stop cleanly.
+pub async fn play_to_run(
+    records: Vec<(u64, Frame)>,
+    cfg: crate::config::Config,
+    opts: &StandinOptions,
+    on_bound: impl FnOnce(SocketAddr),
+) -> Result<(StandinReport, crate::live::RunSummary), PlayError> {
+    let (standin, addr) = Standin::bind(records).await?;
+    on_bound(addr);
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let url = format!("udpout:{addr}");
+    let bridge = tokio::spawn(async move {
+        crate::live::run(cfg, &url, async {
+            let _ = stop_rx.await;
+        })
+        .await
+    });
+    let report = standin.play(opts).await;
+    let _ = stop_tx.send(());
+    let summary = bridge.await??;
+    Ok((report?, summary))
+}
+
 pub struct Standin {
     socket: UdpSocket,
     records: Vec<(u64, Frame)>,

@@ -239,6 +239,21 @@ pub enum SimError {
     Io(#[from] std::io::Error),
 }
 
+/// One simulated run as tlog records, in memory: what the stand-in
+/// autopilot plays and what tests and benches replay.
+///
+/// # Errors
+/// As [`simulate`].
+pub fn records(opts: &SimOptions) -> Result<Vec<(u64, Frame)>, SimError> {
+    let mut w = TlogWriter::new(Vec::new());
+    simulate(opts, &mut w)?;
+    let bytes = w.finish()?;
+    Ok(crate::tlog::TlogReader::new(&bytes[..])
+        .filter_map(Result::ok)
+        .map(|r| (r.time_usec, r.frame))
+        .collect())
+}
+
 /// Writes one simulated run to `out` and returns what it wrote and the truth
 /// behind it.
 ///
