@@ -247,8 +247,8 @@ impl HeadingFusion {
                 let alpha = weight * (1.0 - (-dt / self.tau_s).exp());
                 let beta = 0.1 * alpha * alpha / (2.0 - alpha);
                 self.offset_rad = Some(angle::wrap_pi(predicted + alpha * nu));
-                self.rate_rad_s = (self.rate_rad_s + beta * nu / dt)
-                    .clamp(-MAX_DRIFT_RAD_S, MAX_DRIFT_RAD_S);
+                self.rate_rad_s =
+                    (self.rate_rad_s + beta * nu / dt).clamp(-MAX_DRIFT_RAD_S, MAX_DRIFT_RAD_S);
             }
             Some(_) if self.tau_s > 0.0 => {}
             _ => {
@@ -295,9 +295,9 @@ impl HeadingFusion {
         // age of the newest magnetometer sample (0.5°/s, generous for a gyro).
         let age = (t_s - self.last_t_s).max(0.0);
         let drift = (0.5f64.to_radians() * age).powi(2);
-        let stale = self
-            .last_trained_t_s
-            .map_or(0.0, |t| (STALE_SIGMA_RAD_PER_S * (t_s - t).max(0.0)).powi(2));
+        let stale = self.last_trained_t_s.map_or(0.0, |t| {
+            (STALE_SIGMA_RAD_PER_S * (t_s - t).max(0.0)).powi(2)
+        });
         Some((
             angle::wrap_pi(attitude_yaw_rad + o + self.rate_rad_s * age),
             self.variance_rad2 * self.variance_ratio() + self.extra_variance_rad2 + drift + stale,
@@ -1312,7 +1312,10 @@ mod tests {
         assert!(v < 0.2 * var && v > 0.01 * var, "ratio {}", v / var);
         let (_, later) = f.heading(300.0 + 600.0, 1.0).unwrap();
         let (_, fresh) = f.heading(300.0, 1.0).unwrap();
-        assert!(later > fresh, "ten minutes without training: more uncertain");
+        assert!(
+            later > fresh,
+            "ten minutes without training: more uncertain"
+        );
     }
 
     fn header(sys: u32, comp: u8) -> MavHeader {

@@ -484,7 +484,10 @@ mod tests {
         let copter = load("ardupilot-copter.toml");
         let px4 = load("px4-copter.toml");
         for c in [&rover, &copter, &px4] {
-            assert_eq!(c.state.dir.as_deref(), Some(Path::new("/var/lib/magbridge")));
+            assert_eq!(
+                c.state.dir.as_deref(),
+                Some(Path::new("/var/lib/magbridge"))
+            );
             assert!(c.link.connect.starts_with("serial:"), "{}", c.link.connect);
         }
         // ArduPilot switches EKF3 source sets; PX4 has none.

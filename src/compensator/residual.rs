@@ -211,7 +211,11 @@ impl Group {
         let mut q = 0.0;
         for i in 0..n {
             let row = &self.p[i * n..(i + 1) * n];
-            let off: f64 = row[i + 1..].iter().zip(&h[i + 1..]).map(|(p, x)| p * x).sum();
+            let off: f64 = row[i + 1..]
+                .iter()
+                .zip(&h[i + 1..])
+                .map(|(p, x)| p * x)
+                .sum();
             q += h[i] * (row[i] * h[i] + 2.0 * off);
         }
         q

@@ -762,8 +762,18 @@ fn explore() {
 #[test]
 fn an_anomaly_parses_is_checked_and_rises_and_falls_in_its_window() {
     let a = Anomaly::parse("300:340:150").unwrap();
-    assert_eq!((a.start_s, a.end_s, a.strength_mgauss), (300.0, 340.0, 150.0));
-    for bad in ["300:340", "a:340:1", "340:300:1", "-1:3:1", "1:3:-5", "1:3:nan"] {
+    assert_eq!(
+        (a.start_s, a.end_s, a.strength_mgauss),
+        (300.0, 340.0, 150.0)
+    );
+    for bad in [
+        "300:340",
+        "a:340:1",
+        "340:300:1",
+        "-1:3:1",
+        "1:3:-5",
+        "1:3:nan",
+    ] {
         assert!(Anomaly::parse(bad).is_err(), "{bad}");
     }
     assert_eq!(a.field_ned_mg(299.9).norm(), 0.0);
