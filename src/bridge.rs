@@ -18,6 +18,7 @@ use crate::compensator::{self, CompInput, Compensator, Estimate};
 use crate::config::{Config, SendPolicy};
 use crate::gps::{GpsFail, GpsHealth, GpsState};
 use crate::heading::{self, EarthField};
+use crate::propagation::YawPropagation;
 use crate::readiness::{NotReady, Readiness};
 use crate::state::{BridgeState, StateError, FORMAT_VERSION};
 use crate::telemetry::{self, BootClock, CompassId, MagSample, Telemetry};
@@ -482,6 +483,8 @@ pub struct Bridge {
     last_fix: [Option<Fix>; 2],
     /// No training on samples up to this core time: GPS positions were jumping.
     gps_suspect_until_s: f64,
+    /// The yaw the fused heading is carried with.
+    propagation: YawPropagation,
 }
 
 impl Bridge {
@@ -534,6 +537,7 @@ impl Bridge {
             reference: ReferenceGuard::default(),
             last_fix: [None; 2],
             gps_suspect_until_s: f64::NEG_INFINITY,
+            propagation: YawPropagation::default(),
         }
     }
 
@@ -787,6 +791,12 @@ impl Bridge {
                 },
             });
         }
+        self.propagation.on_attitude(
+            t_s,
+            a.yaw_rad,
+            a.euler_yaw_rate_rad_s,
+            self.gps.state() != GpsState::Healthy,
+        );
         self.attitudes.push(Attitude {
             t_s,
             roll_rad: a.roll_rad,
@@ -997,7 +1007,7 @@ impl Bridge {
             self.fusion.update(
                 p.t_s,
                 &compensated,
-                att.yaw_rad,
+                self.propagation.yaw(att.yaw_rad),
                 trained && outcome_accepted,
                 anomaly_variance_rad2,
             );
@@ -1128,7 +1138,7 @@ impl Bridge {
         let rate = Some(att.yaw_rate_rad_s)
             .filter(|r| r.abs() <= MAX_GYRO_RATE_RAD_S)
             .unwrap_or(0.0);
-        let yaw_now = angle::wrap_pi(att.yaw_rad + rate * dt);
+        let yaw_now = self.propagation.yaw(att.yaw_rad + rate * dt);
         let Some((yaw, var)) = self.fusion.heading(now, yaw_now) else {
             return;
         };

@@ -50,6 +50,7 @@ pub mod gps;
 pub mod heading;
 pub mod live;
 pub mod plot;
+pub mod propagation;
 pub mod readiness;
 pub mod replay;
 pub mod report;

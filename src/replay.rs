@@ -122,6 +122,8 @@ enum Pending {
         log_s: f64,
         raw: f64,
         comp: f64,
+        /// The model's per-sample standard deviation, rad.
+        sigma: f64,
         reference: f64,
         gps: GpsState,
     },
@@ -224,6 +226,7 @@ impl Evaluator {
                 log_s,
                 raw,
                 comp,
+                sigma,
                 reference,
                 gps,
             } => {
@@ -246,11 +249,12 @@ impl Evaluator {
                         truth.map_or(String::new(), |t| format!("{:.3}", t.to_degrees()));
                     let r = writeln!(
                         w,
-                        "{t_s:.4},{log_s:.3},{:.3},{:.3},{:.3},{truth_deg},{}",
+                        "{t_s:.4},{log_s:.3},{:.3},{:.3},{:.3},{truth_deg},{},{:.4}",
                         raw.to_degrees(),
                         comp.to_degrees(),
                         reference.to_degrees(),
-                        gps.as_str()
+                        gps.as_str(),
+                        sigma.to_degrees()
                     );
                     if let Err(source) = r {
                         self.csv_error.get_or_insert(ReplayError::Write {
@@ -296,6 +300,7 @@ impl Observer for Evaluator {
                 log_s: self.log_s,
                 raw: m.raw_rad,
                 comp: m.compensated.heading_rad,
+                sigma: m.compensated.variance_rad2.max(0.0).sqrt(),
                 reference: m.reference_rad,
                 gps: m.gps,
             }),
@@ -368,7 +373,7 @@ pub fn replay(cfg: &Config, log: &Path, opts: &ReplayOptions) -> Result<Report, 
             let mut w = BufWriter::new(File::create(p).map_err(write_err(p))?);
             writeln!(
                 w,
-                "time_s,log_s,raw_deg,compensated_deg,reference_deg,truth_deg,gps"
+                "time_s,log_s,raw_deg,compensated_deg,reference_deg,truth_deg,gps,sigma_deg"
             )
             .map_err(write_err(p))?;
             Some((p.clone(), w))

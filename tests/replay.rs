@@ -291,7 +291,7 @@ fn report_csv_and_plot_from_the_binary() {
     let mut lines = text.lines();
     assert_eq!(
         lines.next(),
-        Some("time_s,log_s,raw_deg,compensated_deg,reference_deg,truth_deg,gps")
+        Some("time_s,log_s,raw_deg,compensated_deg,reference_deg,truth_deg,gps,sigma_deg")
     );
     assert!(lines.count() > 5900);
     let svg = std::fs::read_to_string(&svg).unwrap();

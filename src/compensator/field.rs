@@ -386,7 +386,10 @@ impl Compensator for FieldModel {
             self.noise_var[r] = v + (er * er / (1.0 + lev) - v) / len;
         }
         if let Some((_, var_param)) = said {
-            let h = self.heading_var + (nu * nu - var_param - self.heading_var) / len;
+            // Floored at 0: early samples, whose parameter variance is far
+            // above their innovation, would otherwise wind the mean below
+            // zero and hold the reported variance at its floor for minutes.
+            let h = (self.heading_var + (nu * nu - var_param - self.heading_var) / len).max(0.0);
             self.heading_var = if reopening { h.max(nu * nu) } else { h };
         }
         if reopening {

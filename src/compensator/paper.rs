@@ -976,7 +976,11 @@ impl PaperNet {
             .accepted
             .clamp(1, u64::from(self.cfg.innovation_window));
         let alpha = 1.0 / len as f64;
-        self.innovation_var += alpha * (innovation * innovation - hph - self.innovation_var);
+        // Floored at 0, so that the first samples' large `H P Hᵀ` cannot wind
+        // the mean below zero and hold the reported variance at its floor.
+        self.innovation_var = (self.innovation_var
+            + alpha * (innovation * innovation - hph - self.innovation_var))
+            .max(0.0);
     }
 }
 
