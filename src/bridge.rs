@@ -11,6 +11,7 @@ use std::collections::VecDeque;
 use mavlink::dialects::ardupilotmega::{MavMessage, VISION_POSITION_ESTIMATE_DATA};
 use mavlink::MavHeader;
 
+use crate::ageing::Ageing;
 use crate::align::{Attitude, AttitudeHistory, Lookup};
 use crate::angle;
 use crate::anomaly::{self, AnomalyDetector, Verdict};
@@ -168,9 +169,11 @@ pub struct Counters {
 /// Variance: the model's own per-sample variance, scaled by how much the
 /// fusion lowers the error. While training, the offset is the fused output's
 /// error against the reference and `z` the per-sample one; their mean
-/// squares over the last `VARIANCE_WINDOW_S` give the ratio. Since the last
-/// training sample the variance grows by `STALE_SIGMA_RAD_PER_S` per second
-/// (iron drifts, the model does not know it).
+/// squares over the last `VARIANCE_WINDOW_S` give the ratio (scored once the
+/// model is ready). Since the last training sample the variance grows at the
+/// rate [`Ageing`] measured on frozen copies of the model, and at least by
+/// `STALE_SIGMA_RAD_PER_S` per second (iron drifts, the model does not know
+/// it).
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 struct HeadingFusion {
     tau_s: f64,
@@ -182,14 +185,19 @@ struct HeadingFusion {
     /// Mean squares over training of the fused error and the per-sample one, rad².
     fused_ms_rad2: f64,
     sample_ms_rad2: f64,
+    /// Training samples scored into the means.
+    scored: u32,
+    /// Growth of the error variance with time since the last training
+    /// sample, rad²/s, as [`Ageing`] measured it.
+    growth_rad2_s: Option<f64>,
     last_trained_t_s: Option<f64>,
     extra_variance_rad2: f64,
 }
 
 /// Memory of the fused/per-sample variance ratio, seconds.
 const VARIANCE_WINDOW_S: f64 = 120.0;
-/// Growth of the heading's standard deviation with time since the last
-/// training sample: 0.1° a minute.
+/// Least growth of the heading's standard deviation with time since the
+/// last training sample: 0.1° a minute.
 const STALE_SIGMA_RAD_PER_S: f64 = 0.1 * std::f64::consts::PI / 180.0 / 60.0;
 
 /// Largest yaw drift the fusion follows, rad/s: a gyro worse than 0.5°/s is
@@ -206,6 +214,8 @@ impl HeadingFusion {
             variance_rad2: 0.0,
             fused_ms_rad2: 0.0,
             sample_ms_rad2: 0.0,
+            scored: 0,
+            growth_rad2_s: None,
             last_trained_t_s: None,
             extra_variance_rad2: 0.0,
         }
@@ -230,8 +240,12 @@ impl HeadingFusion {
         est: &Estimate,
         attitude_yaw_rad: f64,
         trained: bool,
+        ready: bool,
         extra_variance_rad2: f64,
     ) {
+        // Errors are scored once the model is ready: before, they are those
+        // of a model still learning, and would hold the means up for minutes.
+        let scored = trained && ready;
         let z = angle::diff(est.heading_rad, attitude_yaw_rad);
         if !z.is_finite() {
             return;
@@ -257,17 +271,17 @@ impl HeadingFusion {
                 self.rate_rad_s = 0.0;
             }
         }
-        if trained {
+        if scored {
             if let Some(o) = self.offset_rad {
                 let dt = self.last_trained_t_s.map_or(0.0, |p| (t_s - p).max(0.0));
-                let w = if self.sample_ms_rad2 == 0.0 {
-                    1.0
-                } else {
-                    1.0 - (-dt / VARIANCE_WINDOW_S).exp()
-                };
+                // A mean over the first samples, then one over the window.
+                self.scored = self.scored.saturating_add(1);
+                let w = (1.0 / f64::from(self.scored)).max(1.0 - (-dt / VARIANCE_WINDOW_S).exp());
                 self.fused_ms_rad2 += w * (o * o - self.fused_ms_rad2);
                 self.sample_ms_rad2 += w * (z * z - self.sample_ms_rad2);
             }
+        }
+        if trained {
             self.last_trained_t_s = Some(t_s);
         }
         // What an anomaly put into the offset leaves it with τ.
@@ -297,7 +311,10 @@ impl HeadingFusion {
         let age = (t_s - self.last_t_s).max(0.0);
         let drift = (0.5f64.to_radians() * age).powi(2);
         let stale = self.last_trained_t_s.map_or(0.0, |t| {
-            (STALE_SIGMA_RAD_PER_S * (t_s - t).max(0.0)).powi(2)
+            let a = (t_s - t).max(0.0);
+            (STALE_SIGMA_RAD_PER_S * a)
+                .powi(2)
+                .max(self.growth_rad2_s.unwrap_or(0.0) * a)
         });
         Some((
             angle::wrap_pi(attitude_yaw_rad + o + self.rate_rad_s * age),
@@ -460,6 +477,8 @@ pub struct Bridge {
     readiness: Readiness,
     denoisers: Option<[WaveletDenoiser; 3]>,
     fusion: HeadingFusion,
+    /// How fast the model's error grows untrained, measured while training.
+    ageing: Ageing,
     anomaly: AnomalyDetector,
     /// The newest sample's field was anomalous beyond the stop margin: no heading.
     anomaly_stop: bool,
@@ -522,6 +541,7 @@ impl Bridge {
                 None
             },
             fusion: HeadingFusion::new(cfg.output.fusion_tau_s),
+            ageing: Ageing::default(),
             anomaly: AnomalyDetector::new(&cfg.anomaly),
             anomaly_stop: false,
             next_send_s: f64::NEG_INFINITY,
@@ -992,6 +1012,11 @@ impl Bridge {
         let trained = reference.is_some();
         let mut outcome_accepted = false;
         if let Some(reference) = reference {
+            if self.readiness.verdict().is_ok() {
+                self.ageing
+                    .on_trained(p.t_s, &x, reference, self.model.as_ref());
+                self.fusion.growth_rad2_s = self.ageing.rate_rad2_s();
+            }
             let outcome = self.model.train(&x, reference);
             outcome_accepted = outcome.accepted;
             if outcome.accepted {
@@ -1009,6 +1034,7 @@ impl Bridge {
                 &compensated,
                 self.propagation.yaw(att.yaw_rad),
                 trained && outcome_accepted,
+                self.readiness.verdict().is_ok(),
                 anomaly_variance_rad2,
             );
         }
@@ -1182,6 +1208,8 @@ impl Bridge {
         self.model = compensator::build(&self.cfg.compensator);
         self.readiness = Readiness::new(&self.cfg.readiness);
         self.fusion.reset();
+        self.ageing = Ageing::default();
+        self.fusion.growth_rad2_s = None;
         self.reset_counter = self.reset_counter.wrapping_add(1);
     }
 }
@@ -1275,7 +1303,7 @@ mod tests {
                     heading_rad: angle::wrap_pi(truth + 0.5f64.to_radians() * rng.normal()),
                     variance_rad2: 0.5f64.to_radians().powi(2),
                 };
-                f.update(t, &est, att, false, 0.0);
+                f.update(t, &est, att, false, true, 0.0);
             }
             let (yaw, var) = f.heading(t, att).unwrap();
             assert!(var > 0.0 && var.is_finite());
@@ -1315,7 +1343,7 @@ mod tests {
                 heading_rad: 1.0 + 1f64.to_radians() * rng.normal(),
                 variance_rad2: var,
             };
-            f.update(t, &est, 1.0, true, 0.0);
+            f.update(t, &est, 1.0, true, true, 0.0);
         }
         // White noise of 1° averaged over 5 s of 10 Hz samples: about a tenth.
         let (_, v) = f.heading(300.0, 1.0).unwrap();

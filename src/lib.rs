@@ -36,6 +36,7 @@
 //! - [`rng`]: SplitMix64, a tiny seedable PRNG for initialisation, the simulator and tests.
 //! - [`cli`]: the command line.
 
+pub mod ageing;
 pub mod align;
 pub mod angle;
 pub mod anomaly;

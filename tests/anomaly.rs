@@ -2,45 +2,15 @@
 //! sent inflates, output stops while the field is far off, and resumes
 //! after; no heading sent in or near the anomaly is off by more than 3σ.
 
+mod common;
+
 use std::path::Path;
 
 use magbridge::angle;
-use magbridge::bridge::{Bridge, Event, Observer};
 use magbridge::config::Config;
-use magbridge::sim::{simulate, Anomaly, Scenario, SimOptions};
-use magbridge::tlog::{TlogReader, TlogWriter};
+use magbridge::sim::{Anomaly, Scenario, SimOptions};
 
-/// Events with the log time (seconds from the first record) they came at.
-#[derive(Default)]
-struct Recorder {
-    log_s: f64,
-    truth: Vec<(f64, f64)>,
-    /// (core time, log time, yaw, variance).
-    sent: Vec<(f64, f64, f64, f64)>,
-}
-
-impl Observer for Recorder {
-    fn event(&mut self, e: &Event) {
-        match *e {
-            Event::Truth { t_s, yaw_rad } => self.truth.push((t_s, yaw_rad)),
-            Event::Sent {
-                t_s,
-                yaw_rad,
-                variance_rad2,
-            } => self.sent.push((t_s, self.log_s, yaw_rad, variance_rad2)),
-            _ => {}
-        }
-    }
-}
-
-impl Recorder {
-    /// The true yaw at core time `t_s`, interpolated on the circle.
-    fn truth_at(&self, t_s: f64) -> Option<f64> {
-        let i = self.truth.partition_point(|&(t, _)| t <= t_s);
-        let (&(t0, y0), &(t1, y1)) = (self.truth.get(i.checked_sub(1)?)?, self.truth.get(i)?);
-        Some(angle::lerp(y0, y1, (t_s - t0) / (t1 - t0)))
-    }
-}
+use common::{play, Recorder};
 
 const OUTAGE: (f64, f64) = (400.0, 600.0);
 const ANOMALY: Anomaly = Anomaly {
@@ -57,22 +27,9 @@ fn run(model: &str) -> (Recorder, magbridge::bridge::Counters) {
         outages: vec![OUTAGE],
         anomalies: vec![ANOMALY],
     };
-    let mut w = TlogWriter::new(Vec::new());
-    simulate(&opts, &mut w).unwrap();
-    let bytes = w.finish().unwrap();
     let text = format!("[compensator]\nmodel = \"{model}\"\n");
     let cfg = Config::from_toml_str(&text, Path::new("test.toml")).unwrap();
-    let mut bridge = Bridge::new(&cfg);
-    let (mut rec, mut out) = (Recorder::default(), Vec::new());
-    let mut first = None;
-    for r in TlogReader::new(&bytes[..]) {
-        let r = r.unwrap();
-        let Ok(msg) = r.frame.parse() else { continue };
-        rec.log_s = (r.time_usec - *first.get_or_insert(r.time_usec)) as f64 * 1e-6;
-        bridge.handle(r.time_usec, &r.frame.header(), &msg, &mut out, &mut rec);
-        out.clear();
-    }
-    (rec, bridge.counters())
+    play(&opts, &cfg)
 }
 
 #[test]

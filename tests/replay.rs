@@ -48,7 +48,7 @@ const GOLDEN: &[(&str, u64, u64, u64, u64, u64, u64)] = &[
         0,
         0,
         662,
-        406,
+        404,
         0,
     ),
     (
@@ -64,7 +64,8 @@ const GOLDEN: &[(&str, u64, u64, u64, u64, u64, u64)] = &[
     // current interference and the plane's banked turns inside the anomaly
     // band (with `paper`, the uncorrected field left it: 28208 and 14303
     // trained). Its own χ² gate refuses more of the codelever copter's
-    // tumbling first minutes than the paper net did (406, paper 484).
+    // tumbling first minutes than the paper net did (404, paper 484; 406
+    // before the fit's memory was counted in seconds).
     ("copter-survey_seed1.tlog", 49800, 0, 0, 30000, 29495, 0),
     ("figure8_seed1.tlog", 46200, 0, 0, 15000, 14749, 0),
     ("plane-orbit_seed1.tlog", 46200, 0, 0, 15000, 14749, 0),

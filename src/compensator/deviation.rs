@@ -235,6 +235,10 @@ impl Compensator for DeviationCurve {
     fn save(&self) -> ModelState {
         ModelState::Deviation5(self.clone())
     }
+
+    fn frozen(&self) -> Box<dyn Compensator> {
+        Box::new(self.clone())
+    }
 }
 
 #[cfg(test)]

@@ -68,6 +68,10 @@ const CURRENT_SCALE_A: f64 = 10.0;
 pub struct FieldConfig {
     /// Per-sample forgetting factor λ (1: none; memory ≈ 1 / (1 − λ) samples).
     pub forgetting: f64,
+    /// Memory of the fit in seconds of sample time: the information is
+    /// forgotten by `e^(−Δt / memory_s)` between samples, so the memory is
+    /// the same at any magnetometer rate (0: none; on top of `forgetting`).
+    pub memory_s: f64,
     /// Floor of the per-axis residual σ (sensor noise, WMM error), mG.
     pub field_sigma_mgauss: f64,
     /// Prior σ of each soft-iron entry of `A` about the identity.
@@ -91,7 +95,8 @@ pub struct FieldConfig {
 impl Default for FieldConfig {
     fn default() -> Self {
         FieldConfig {
-            forgetting: 0.9998,
+            forgetting: 1.0,
+            memory_s: 100.0,
             field_sigma_mgauss: 3.0,
             prior_soft_sigma: 0.2,
             prior_hard_sigma_mgauss: 500.0,
@@ -121,6 +126,9 @@ impl FieldConfig {
     /// The first bad value, with its full key and what would be accepted.
     pub fn validate(&self) -> Result<(), ConfigError> {
         check_range("forgetting", self.forgetting, 0.9, 1.0)?;
+        if self.memory_s != 0.0 {
+            check_range("memory_s", self.memory_s, 10.0, 1e7)?;
+        }
         check_range("field_sigma_mgauss", self.field_sigma_mgauss, 0.01, 1000.0)?;
         check_range("prior_soft_sigma", self.prior_soft_sigma, 1e-4, 10.0)?;
         check_range(
@@ -179,6 +187,9 @@ pub struct FieldModel {
     heading_var: f64,
     consecutive_rejections: u32,
     stats: FieldStats,
+    /// Sample time of the last update, for the forgetting over time.
+    #[serde(default)]
+    last_update_t_s: Option<f64>,
 }
 
 /// `φ = [m / F, 1, I / I₀]`.
@@ -217,6 +228,7 @@ impl FieldModel {
             heading_var: cfg.sigma_floor_deg.to_radians().powi(2),
             consecutive_rejections: 0,
             stats: FieldStats::default(),
+            last_update_t_s: None,
             cfg: cfg.clone(),
         }
     }
@@ -368,11 +380,21 @@ impl Compensator for FieldModel {
             self.consecutive_rejections = self.consecutive_rejections.saturating_add(1);
             return skipped(nu);
         }
-        if !self.fit.update(&phi, &y) {
+        // Forgetting over the time since the last update. A gap counts as a
+        // second at most (the fit is not worn away while nothing trains it,
+        // say through an outage), time going back as none.
+        let extra = match (self.last_update_t_s, self.cfg.memory_s > 0.0) {
+            (Some(t0), true) => (-(x.t_s - t0).clamp(0.0, 1.0) / self.cfg.memory_s).exp(),
+            _ => 1.0,
+        };
+        if !self.fit.update_forgetting(&phi, &y, extra) {
             self.stats.numeric_skipped += 1;
             return skipped(nu);
         }
         self.stats.accepted += 1;
+        if x.t_s.is_finite() {
+            self.last_update_t_s = Some(x.t_s);
+        }
         let len = self
             .stats
             .accepted
@@ -409,6 +431,10 @@ impl Compensator for FieldModel {
     fn save(&self) -> ModelState {
         ModelState::Field(self.clone())
     }
+
+    fn frozen(&self) -> Box<dyn Compensator> {
+        Box::new(self.clone())
+    }
 }
 
 #[cfg(test)]
@@ -427,6 +453,8 @@ mod tests {
     const CURRENT: [f64; 3] = [1.5, -0.8, 2.0];
 
     struct Vehicle {
+        /// Sample time, s.
+        t: f64,
         roll: f64,
         pitch: f64,
         yaw: f64,
@@ -443,7 +471,7 @@ mod tests {
         });
         let decl = NED[1].atan2(NED[0]);
         CompInput {
-            t_s: 0.0,
+            t_s: v.t,
             raw_heading_rad: angle::wrap_pi(heading::magnetic_heading(m, v.roll, v.pitch) + decl),
             roll_rad: v.roll,
             pitch_rad: v.pitch,
@@ -457,6 +485,7 @@ mod tests {
     fn tumbling(k: usize, rng: &mut SplitMix64) -> Vehicle {
         let t = k as f64 * 0.02;
         Vehicle {
+            t,
             roll: deg(25.0) * (0.7 * t).sin(),
             pitch: deg(20.0) * (0.43 * t).cos(),
             yaw: angle::wrap_pi(0.3 * t),
@@ -499,6 +528,7 @@ mod tests {
         let mut rng = SplitMix64::new(2);
         for k in 0..6000 {
             let v = Vehicle {
+                t: k as f64 * 0.1,
                 roll: 0.0,
                 pitch: 0.0,
                 yaw: angle::wrap_pi(k as f64 * 0.005),
@@ -509,6 +539,7 @@ mod tests {
         let mut worst = 0f64;
         for k in 0..360 {
             let v = Vehicle {
+                t: 600.0,
                 roll: 0.0,
                 pitch: 0.0,
                 yaw: deg(k as f64 - 179.5),

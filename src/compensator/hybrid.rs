@@ -211,6 +211,14 @@ impl Compensator for Hybrid {
             residual: Box::new(self.residual.save()),
         })
     }
+
+    fn frozen(&self) -> Box<dyn Compensator> {
+        Box::new(Hybrid {
+            field: self.field.clone(),
+            residual: self.residual.frozen(),
+            sigma_floor_deg: self.sigma_floor_deg,
+        })
+    }
 }
 
 /// The saved hybrid: both stages.

@@ -73,6 +73,9 @@ pub trait Compensator: Send {
 
     /// Everything the model learned, for the saved state.
     fn save(&self) -> ModelState;
+
+    /// An independent copy, frozen as the model is now.
+    fn frozen(&self) -> Box<dyn Compensator>;
 }
 
 /// A saved model, tagged by the model's name so that a model added later is

@@ -993,6 +993,10 @@ impl Compensator for PaperNet {
         ModelState::Paper(self.clone())
     }
 
+    fn frozen(&self) -> Box<dyn Compensator> {
+        Box::new(self.clone())
+    }
+
     /// The wrapped net output; a non-finite raw heading gives a NaN heading
     /// with infinite variance.
     fn predict(&self, x: &CompInput) -> Estimate {

@@ -44,6 +44,10 @@ impl Compensator for RawModel {
         ModelState::Raw(self.clone())
     }
 
+    fn frozen(&self) -> Box<dyn Compensator> {
+        Box::new(self.clone())
+    }
+
     fn train(&mut self, x: &CompInput, reference_rad: f64) -> TrainOutcome {
         let e = angle::diff(reference_rad, x.raw_heading_rad);
         if !e.is_finite() {

@@ -540,6 +540,10 @@ impl Compensator for ResidualNet {
     fn save(&self) -> ModelState {
         ModelState::Residual(self.clone())
     }
+
+    fn frozen(&self) -> Box<dyn Compensator> {
+        Box::new(self.clone())
+    }
 }
 
 #[cfg(test)]

@@ -203,10 +203,20 @@ impl Wls {
     /// changes nothing, when the sample or the result is not finite or the
     /// factorisation fails.
     pub fn update(&mut self, phi: &[f64; N], y: &[f64]) -> bool {
-        if y.len() != self.theta.len() || !phi.iter().chain(y).all(|v| v.is_finite()) {
+        self.update_forgetting(phi, y, 1.0)
+    }
+
+    /// [`Wls::update`] with the information forgotten by a further factor
+    /// `extra` in [0.5, 1] (a forgetting over time, for samples that come at
+    /// any rate).
+    pub fn update_forgetting(&mut self, phi: &[f64; N], y: &[f64], extra: f64) -> bool {
+        if y.len() != self.theta.len()
+            || !phi.iter().chain(y).all(|v| v.is_finite())
+            || !extra.is_finite()
+        {
             return false;
         }
-        let lam = self.forgetting;
+        let lam = self.forgetting * extra.clamp(0.5, 1.0);
         let mut info = [[0.0; N]; N];
         let mut trace = 0.0;
         for i in 0..N {

@@ -1,0 +1,71 @@
+//! A simulated log played through the bridge core, with what it sent and
+//! the truth (shared by the integration tests that score sent headings).
+
+#![allow(dead_code)] // each test crate uses its own part
+
+use magbridge::angle;
+use magbridge::bridge::{Bridge, Counters, Event, Observer};
+use magbridge::config::Config;
+use magbridge::sim::{simulate, SimOptions};
+use magbridge::tlog::{TlogReader, TlogWriter};
+
+/// Events with the log time (seconds from the first record) they came at.
+#[derive(Default)]
+pub struct Recorder {
+    log_s: f64,
+    truth: Vec<(f64, f64)>,
+    /// (core time, log time, yaw, variance).
+    pub sent: Vec<(f64, f64, f64, f64)>,
+}
+
+impl Observer for Recorder {
+    fn event(&mut self, e: &Event) {
+        match *e {
+            Event::Truth { t_s, yaw_rad } => self.truth.push((t_s, yaw_rad)),
+            Event::Sent {
+                t_s,
+                yaw_rad,
+                variance_rad2,
+            } => self.sent.push((t_s, self.log_s, yaw_rad, variance_rad2)),
+            _ => {}
+        }
+    }
+}
+
+impl Recorder {
+    /// The true yaw at core time `t_s`, interpolated on the circle.
+    pub fn truth_at(&self, t_s: f64) -> Option<f64> {
+        let i = self.truth.partition_point(|&(t, _)| t <= t_s);
+        let (&(t0, y0), &(t1, y1)) = (self.truth.get(i.checked_sub(1)?)?, self.truth.get(i)?);
+        Some(angle::lerp(y0, y1, (t_s - t0) / (t1 - t0)))
+    }
+
+    /// Every sent heading as (log time, error against the truth, σ), rad.
+    pub fn scored(&self) -> Vec<(f64, f64, f64)> {
+        self.sent
+            .iter()
+            .filter_map(|&(t, log_s, yaw, var)| {
+                self.truth_at(t)
+                    .map(|truth| (log_s, angle::diff(yaw, truth), var.sqrt()))
+            })
+            .collect()
+    }
+}
+
+/// Simulates `opts` and plays it through a bridge built from `cfg`.
+pub fn play(opts: &SimOptions, cfg: &Config) -> (Recorder, Counters) {
+    let mut w = TlogWriter::new(Vec::new());
+    simulate(opts, &mut w).unwrap();
+    let bytes = w.finish().unwrap();
+    let mut bridge = Bridge::new(cfg);
+    let (mut rec, mut out) = (Recorder::default(), Vec::new());
+    let mut first = None;
+    for r in TlogReader::new(&bytes[..]) {
+        let r = r.unwrap();
+        let Ok(msg) = r.frame.parse() else { continue };
+        rec.log_s = (r.time_usec - *first.get_or_insert(r.time_usec)) as f64 * 1e-6;
+        bridge.handle(r.time_usec, &r.frame.header(), &msg, &mut out, &mut rec);
+        out.clear();
+    }
+    (rec, bridge.counters())
+}

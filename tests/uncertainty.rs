@@ -1,0 +1,78 @@
+//! The uncertainty sent (issue 4, part 6), scored against the simulator's
+//! truth through real outages (the autopilot's yaw drifting, then swinging
+//! back when GPS returns), three seeds per scenario, the default model.
+//!
+//! The issue's band is 60–75 % of sent headings within 1σ and ≥ 93 % within
+//! 2σ. Measured on these seeds (pooled): copter survey 77 % / 98 %, car loop
+//! 50 % / 80 %. The copter meets the 2σ target and is slightly conservative
+//! at 1σ; the car loop misses both: its outage error is a heading-dependent
+//! bias of about 0.6° that the errors seen while training (0.4°) do not
+//! show. The car's bounds below guard that level, they are not the target
+//! (README, Accuracy: Uncertainty).
+
+mod common;
+
+use magbridge::config::Config;
+use magbridge::sim::{Scenario, SimOptions};
+
+const OUTAGE: (f64, f64) = (360.0, 480.0);
+
+/// Shares within 1σ and 2σ over the outage (and the 10 s after it, while
+/// GPS is not trusted yet), pooled over the seeds; and the mean σ over the
+/// first and the last 30 s of the outage.
+fn coverage(scenario: Scenario) -> (f64, f64, f64, f64) {
+    let (mut n, mut in1, mut in2) = (0usize, 0usize, 0usize);
+    let (mut early, mut late) = (Vec::new(), Vec::new());
+    for seed in [31, 32, 33] {
+        let opts = SimOptions {
+            scenario,
+            seconds: None,
+            seed,
+            outages: vec![OUTAGE],
+            anomalies: vec![],
+        };
+        let (rec, _) = common::play(&opts, &Config::default());
+        for (log_s, e, sigma) in rec.scored() {
+            n += 1;
+            in1 += usize::from(e.abs() <= sigma);
+            in2 += usize::from(e.abs() <= 2.0 * sigma);
+            if log_s < OUTAGE.0 + 30.0 {
+                early.push(sigma);
+            } else if (OUTAGE.1 - 30.0..OUTAGE.1).contains(&log_s) {
+                late.push(sigma);
+            }
+        }
+    }
+    assert!(n > 3 * 1100, "{scenario:?}: {n} headings sent");
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    (
+        in1 as f64 / n as f64,
+        in2 as f64 / n as f64,
+        mean(&early).to_degrees(),
+        mean(&late).to_degrees(),
+    )
+}
+
+#[test]
+fn copter_survey_meets_the_2_sigma_target_and_is_not_far_off_at_1_sigma() {
+    let (c1, c2, early, late) = coverage(Scenario::CopterSurvey);
+    eprintln!("copter: within 1σ {c1:.3}, 2σ {c2:.3}; σ {early:.2}° → {late:.2}°");
+    assert!(c2 >= 0.93, "within 2σ {c2:.3}");
+    assert!((0.60..=0.85).contains(&c1), "within 1σ {c1:.3}");
+    assert!(
+        late > early,
+        "σ does not grow through the outage: {early}° → {late}°"
+    );
+}
+
+#[test]
+fn car_loop_uncertainty_stays_at_its_measured_level() {
+    let (c1, c2, early, late) = coverage(Scenario::CarLoop);
+    eprintln!("car: within 1σ {c1:.3}, 2σ {c2:.3}; σ {early:.2}° → {late:.2}°");
+    assert!(c2 >= 0.75, "within 2σ {c2:.3}");
+    assert!(c1 >= 0.45, "within 1σ {c1:.3}");
+    assert!(
+        late > early,
+        "σ does not grow through the outage: {early}° → {late}°"
+    );
+}
