@@ -117,12 +117,28 @@ impl Tracker2 {
     }
 
     pub(crate) fn advance(&mut self, target: f64, target_rate: f64, dt: f64) -> (f64, f64) {
+        self.advance_limited(target, target_rate, dt, f64::INFINITY)
+    }
+
+    /// [`Tracker2::advance`] with the rate held within ±`max_rate`.
+    pub(crate) fn advance_limited(
+        &mut self,
+        target: f64,
+        target_rate: f64,
+        dt: f64,
+        max_rate: f64,
+    ) -> (f64, f64) {
         let x0 = self.x;
         let a = self.wn * self.wn * (target - self.x)
             + 2.0 * self.zeta * self.wn * (target_rate - self.v);
-        self.v += a * dt;
+        self.v = (self.v + a * dt).clamp(-max_rate, max_rate);
         self.x += self.v * dt;
         (x0, self.v)
+    }
+
+    /// The tracked value now.
+    pub(crate) fn value(&self) -> f64 {
+        self.x
     }
 }
 

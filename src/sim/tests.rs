@@ -643,6 +643,28 @@ fn vehicles_move_like_their_kind() {
 }
 
 #[test]
+fn a_copter_mission_flown_again_goes_on_from_its_yaw_without_a_whirl() {
+    // The mission is about 600 s long; past it the copter flies it again,
+    // from the yaw its spins left it at (it once whirled at 1300°/s there).
+    let copter = truth_run(Scenario::CopterSurvey, 900.0, 2);
+    let fastest = |from: f64, to: f64| {
+        copter
+            .iter()
+            .filter(|t| (from..to).contains(&t.t_s))
+            .map(|t| t.euler_rate_rad_s[2].abs())
+            .fold(0.0, f64::max)
+    };
+    let (first, again) = (fastest(0.0, 590.0), fastest(590.0, 900.0));
+    assert!(first < deg(90.0), "{}°/s", first.to_degrees());
+    assert!(
+        again < deg(90.0),
+        "{}°/s flying it again",
+        again.to_degrees()
+    );
+    assert!(copter.iter().any(|t| t.t_s > 700.0 && t.armed));
+}
+
+#[test]
 fn simstate_is_the_truth() {
     let truth = truth_run(Scenario::PlaneOrbit, 20.0, 8);
     let (bytes, _) = run_to_vec(&opts(Scenario::PlaneOrbit, Some(20.0), 8));

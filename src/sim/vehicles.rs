@@ -494,6 +494,9 @@ pub(crate) struct Copter {
     idx: usize,
     legs_done: u64,
     yaw: Tracker2,
+    /// Whole turns added to the mission's yaw reference when it is flown
+    /// again, so that it goes on from where the spins left the vehicle.
+    yaw_turns_rad: f64,
     roll: Tracker2,
     pitch: Tracker2,
     turb_roll: NoiseOscillator,
@@ -519,6 +522,8 @@ const SURVEY_SPEED_M_S: f64 = 8.0;
 const TURN_SPEED_M_S: f64 = 5.0;
 const SIDESTEP_SPEED_M_S: f64 = 5.0;
 const SPIN_RATE: f64 = 60.0 * PI / 180.0;
+/// Fastest yaw the copter turns at (ArduPilot's pilot yaw rate, PILOT_Y_RATE 202°/s).
+const COPTER_MAX_YAW_RATE: f64 = 202.0 * PI / 180.0;
 
 impl Copter {
     pub(crate) fn new(p: CopterParams, dt: f64, rng: &mut Rng) -> Self {
@@ -538,6 +543,7 @@ impl Copter {
             idx: 0,
             legs_done: 0,
             yaw: Tracker2::new(p.initial_yaw_rad, 6.0, 1.0),
+            yaw_turns_rad: 0.0,
             roll: Tracker2::new(ground_tilt[0], 12.0, 0.8),
             pitch: Tracker2::new(ground_tilt[1], 12.0, 0.8),
             turb_roll: NoiseOscillator::new(0.5_f64.to_radians(), 1.2, 0.4),
@@ -642,6 +648,14 @@ impl Copter {
         if self.t - self.cycle_start >= cycle {
             self.cycle_start += cycle;
             self.idx = 0;
+            // Flown again from the yaw the vehicle stands at now.
+            let yaw_now = self.yaw.value();
+            let wrapped = angle::wrap_pi(yaw_now);
+            self.segs = Self::mission(&CopterParams {
+                initial_yaw_rad: wrapped,
+                ..self.p
+            });
+            self.yaw_turns_rad = yaw_now - wrapped;
         }
         let tc = self.t - self.cycle_start;
         while self.idx + 1 < self.segs.len() && tc >= self.segs[self.idx + 1].t0 {
@@ -662,7 +676,12 @@ impl Copter {
         // The gust and noise processes run always, so their streams stay aligned.
         let gust = Vector3::new(self.gust_n.step(rng), self.gust_e.step(rng), 0.0);
         let i_noise = self.current_noise.step(rng);
-        let (yaw, yaw_rate) = self.yaw.advance(yaw_ref, yaw_rate_ref, dt);
+        let (yaw, yaw_rate) = self.yaw.advance_limited(
+            yaw_ref + self.yaw_turns_rad,
+            yaw_rate_ref,
+            dt,
+            COPTER_MAX_YAW_RATE,
+        );
 
         // Thrust per unit mass: T/m = a − g + DRAG·v_air.
         let wind = Vector3::new(self.p.wind_ned_m_s[0], self.p.wind_ned_m_s[1], 0.0) + gust;
