@@ -38,6 +38,26 @@ impl std::error::Error for ConfigError {}
 ///
 /// # Errors
 /// The value is outside the range.
+/// A config section (`compensator.field`), whose keys are checked by
+/// their short names and reported by their full ones.
+pub struct Section(pub &'static str);
+
+impl Section {
+    /// [`check_range`] for `self.name`.
+    ///
+    /// # Errors
+    /// `v` outside `lo..=hi`, with the full key and the range accepted.
+    pub fn check_range<T: PartialOrd + fmt::Display + Copy>(
+        &self,
+        name: &str,
+        v: T,
+        lo: T,
+        hi: T,
+    ) -> Result<(), ConfigError> {
+        check_range(&format!("{}.{name}", self.0), v, lo, hi)
+    }
+}
+
 pub fn check_range<T: PartialOrd + fmt::Display + Copy>(
     key: &str,
     v: T,

@@ -52,7 +52,7 @@ use serde::{Deserialize, Serialize};
 use super::wls::{Wls, N};
 use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome};
 use crate::angle;
-use crate::config_error::ConfigError;
+use crate::config_error::{ConfigError, Section};
 use crate::heading;
 
 const KEY: &str = "compensator.field";
@@ -110,14 +110,7 @@ impl Default for FieldConfig {
     }
 }
 
-fn check_range<T: PartialOrd + std::fmt::Display + Copy>(
-    name: &str,
-    v: T,
-    lo: T,
-    hi: T,
-) -> Result<(), ConfigError> {
-    crate::config_error::check_range(&format!("{KEY}.{name}"), v, lo, hi)
-}
+const SECTION: Section = Section(KEY);
 
 impl FieldConfig {
     /// Checks every value.
@@ -125,28 +118,28 @@ impl FieldConfig {
     /// # Errors
     /// The first bad value, with its full key and what would be accepted.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        check_range("forgetting", self.forgetting, 0.9, 1.0)?;
+        SECTION.check_range("forgetting", self.forgetting, 0.9, 1.0)?;
         if self.memory_s != 0.0 {
-            check_range("memory_s", self.memory_s, 10.0, 1e7)?;
+            SECTION.check_range("memory_s", self.memory_s, 10.0, 1e7)?;
         }
-        check_range("field_sigma_mgauss", self.field_sigma_mgauss, 0.01, 1000.0)?;
-        check_range("prior_soft_sigma", self.prior_soft_sigma, 1e-4, 10.0)?;
-        check_range(
+        SECTION.check_range("field_sigma_mgauss", self.field_sigma_mgauss, 0.01, 1000.0)?;
+        SECTION.check_range("prior_soft_sigma", self.prior_soft_sigma, 1e-4, 10.0)?;
+        SECTION.check_range(
             "prior_hard_sigma_mgauss",
             self.prior_hard_sigma_mgauss,
             0.1,
             1e5,
         )?;
-        check_range(
+        SECTION.check_range(
             "prior_current_sigma_mgauss_per_a",
             self.prior_current_sigma_mgauss_per_a,
             1e-3,
             1e4,
         )?;
-        check_range("gate_chi2", self.gate_chi2, 1.0, 1e9)?;
-        check_range("gate_reopen_after", self.gate_reopen_after, 1, u32::MAX)?;
-        check_range("innovation_window", self.innovation_window, 1, 1_000_000)?;
-        check_range("sigma_floor_deg", self.sigma_floor_deg, 1e-4, 90.0)?;
+        SECTION.check_range("gate_chi2", self.gate_chi2, 1.0, 1e9)?;
+        SECTION.check_range("gate_reopen_after", self.gate_reopen_after, 1, u32::MAX)?;
+        SECTION.check_range("innovation_window", self.innovation_window, 1, 1_000_000)?;
+        SECTION.check_range("sigma_floor_deg", self.sigma_floor_deg, 1e-4, 90.0)?;
         Ok(())
     }
 }

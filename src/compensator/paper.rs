@@ -132,7 +132,7 @@ use std::f64::consts::{PI, TAU};
 
 use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome};
 use crate::angle;
-use crate::config_error::ConfigError;
+use crate::config_error::{ConfigError, Section};
 use crate::rng::SplitMix64;
 
 /// Bins of raw heading (10° each) in which the blend counts training.
@@ -221,14 +221,7 @@ impl Default for PaperConfig {
 
 const KEY: &str = "compensator.paper";
 
-fn check_range<T: PartialOrd + std::fmt::Display + Copy>(
-    name: &str,
-    v: T,
-    lo: T,
-    hi: T,
-) -> Result<(), ConfigError> {
-    crate::config_error::check_range(&format!("{KEY}.{name}"), v, lo, hi)
-}
+const SECTION: Section = Section(KEY);
 
 impl PaperConfig {
     /// Checks every value.
@@ -236,13 +229,13 @@ impl PaperConfig {
     /// # Errors
     /// The first bad value, with its full key and what would be accepted.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        check_range("hidden", self.hidden, 1, MAX_HIDDEN)?;
-        check_range("r_deg", self.r_deg, 1e-3, 90.0)?;
-        check_range("p0", self.p0, 1e-6, 1e6)?;
-        check_range("q", self.q, 0.0, self.p0 * 1e-2)?;
-        check_range("p_min", self.p_min, 0.0, self.p0 * 1e-2)?;
-        check_range("buffer", self.buffer, 0, 100_000)?;
-        check_range("buffer_sectors", self.buffer_sectors, 1, 360)?;
+        SECTION.check_range("hidden", self.hidden, 1, MAX_HIDDEN)?;
+        SECTION.check_range("r_deg", self.r_deg, 1e-3, 90.0)?;
+        SECTION.check_range("p0", self.p0, 1e-6, 1e6)?;
+        SECTION.check_range("q", self.q, 0.0, self.p0 * 1e-2)?;
+        SECTION.check_range("p_min", self.p_min, 0.0, self.p0 * 1e-2)?;
+        SECTION.check_range("buffer", self.buffer, 0, 100_000)?;
+        SECTION.check_range("buffer_sectors", self.buffer_sectors, 1, 360)?;
         if self.buffer != 0 && self.buffer < self.buffer_sectors {
             return Err(ConfigError::new(
                 format!("{KEY}.buffer"),
@@ -253,15 +246,15 @@ impl PaperConfig {
                 ),
             ));
         }
-        check_range("revisit_per_sample", self.revisit_per_sample, 0, 16)?;
-        check_range("gate_sigma", self.gate_sigma, 1.0, 1e6)?;
-        check_range("gate_reopen_after", self.gate_reopen_after, 1, u32::MAX)?;
-        check_range("innovation_window", self.innovation_window, 1, 1_000_000)?;
-        check_range("sigma_floor_deg", self.sigma_floor_deg, 1e-4, 90.0)?;
-        check_range("seam_overlap_deg", self.seam_overlap_deg, 0.0, 90.0)?;
-        check_range("blend_full_after", self.blend_full_after, 0, 1_000_000)?;
-        check_range("blend_reach_deg", self.blend_reach_deg, 10.0, 180.0)?;
-        check_range("fallback_window", self.fallback_window, 1, 1_000_000)?;
+        SECTION.check_range("revisit_per_sample", self.revisit_per_sample, 0, 16)?;
+        SECTION.check_range("gate_sigma", self.gate_sigma, 1.0, 1e6)?;
+        SECTION.check_range("gate_reopen_after", self.gate_reopen_after, 1, u32::MAX)?;
+        SECTION.check_range("innovation_window", self.innovation_window, 1, 1_000_000)?;
+        SECTION.check_range("sigma_floor_deg", self.sigma_floor_deg, 1e-4, 90.0)?;
+        SECTION.check_range("seam_overlap_deg", self.seam_overlap_deg, 0.0, 90.0)?;
+        SECTION.check_range("blend_full_after", self.blend_full_after, 0, 1_000_000)?;
+        SECTION.check_range("blend_reach_deg", self.blend_reach_deg, 10.0, 180.0)?;
+        SECTION.check_range("fallback_window", self.fallback_window, 1, 1_000_000)?;
         Ok(())
     }
 

@@ -72,7 +72,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome};
 use crate::angle;
-use crate::config_error::ConfigError;
+use crate::config_error::{ConfigError, Section};
 use crate::heading;
 use crate::rng::SplitMix64;
 
@@ -139,14 +139,7 @@ impl Default for ResidualConfig {
     }
 }
 
-fn check_range<T: PartialOrd + std::fmt::Display + Copy>(
-    name: &str,
-    v: T,
-    lo: T,
-    hi: T,
-) -> Result<(), ConfigError> {
-    crate::config_error::check_range(&format!("{KEY}.{name}"), v, lo, hi)
-}
+const SECTION: Section = Section(KEY);
 
 impl ResidualConfig {
     /// Checks every value.
@@ -154,15 +147,15 @@ impl ResidualConfig {
     /// # Errors
     /// The first bad value, with its full key and what would be accepted.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        check_range("hidden", self.hidden, 0, 32)?;
-        check_range("prior_sigma_deg", self.prior_sigma_deg, 0.1, 180.0)?;
-        check_range("hidden_prior_sigma", self.hidden_prior_sigma, 1e-3, 10.0)?;
-        check_range("process_noise_per_s", self.process_noise_per_s, 0.0, 1.0)?;
-        check_range("r_deg", self.r_deg, 1e-3, 90.0)?;
-        check_range("gate_sigma", self.gate_sigma, 1.0, 1e6)?;
-        check_range("gate_reopen_after", self.gate_reopen_after, 1, u32::MAX)?;
-        check_range("innovation_window", self.innovation_window, 1, 1_000_000)?;
-        check_range("sigma_floor_deg", self.sigma_floor_deg, 1e-4, 90.0)?;
+        SECTION.check_range("hidden", self.hidden, 0, 32)?;
+        SECTION.check_range("prior_sigma_deg", self.prior_sigma_deg, 0.1, 180.0)?;
+        SECTION.check_range("hidden_prior_sigma", self.hidden_prior_sigma, 1e-3, 10.0)?;
+        SECTION.check_range("process_noise_per_s", self.process_noise_per_s, 0.0, 1.0)?;
+        SECTION.check_range("r_deg", self.r_deg, 1e-3, 90.0)?;
+        SECTION.check_range("gate_sigma", self.gate_sigma, 1.0, 1e6)?;
+        SECTION.check_range("gate_reopen_after", self.gate_reopen_after, 1, u32::MAX)?;
+        SECTION.check_range("innovation_window", self.innovation_window, 1, 1_000_000)?;
+        SECTION.check_range("sigma_floor_deg", self.sigma_floor_deg, 1e-4, 90.0)?;
         Ok(())
     }
 }
