@@ -39,14 +39,7 @@ fn bench_models(c: &mut Criterion) {
     let warm = 20_000;
     let inputs = samples(warm + 100_000);
     let mut g = c.benchmark_group("model");
-    for kind in [
-        ModelKind::Raw,
-        ModelKind::Paper,
-        ModelKind::Deviation5,
-        ModelKind::Field,
-        ModelKind::Hybrid,
-        ModelKind::Residual,
-    ] {
+    for &kind in ModelKind::ALL {
         let cfg = CompensatorConfig {
             model: kind,
             ..CompensatorConfig::default()
