@@ -160,11 +160,16 @@ pub struct Counters {
 /// but is noisy and has heading-dependent residuals. The filter tracks their
 /// difference, the offset `o = ψ_mag − ψ_att`, and its rate (the autopilot's
 /// yaw drift) with a critically damped alpha-beta filter of time constant
-/// `tau_s` (α = 1 − e^(−dt/τ), β = α²/(2 − α) / 10: the rate is learned
-/// ten times slower than the offset, so that heading-dependent residuals
-/// met while turning are not taken for drift): the output `ψ_att + o` is
-/// continuous between magnetometer samples, averages their noise over τ,
-/// and follows a constant drift without lag.
+/// `tau_s`: the offset is the mean of the samples' `z` weighted by their
+/// inverse variance and by `e^(−age/τ)` (α = w / Σw; for samples of equal
+/// variance α = 1 − e^(−dt/τ)), so that an anomalous sample, or one of a
+/// model still learning, counts for less; β = α²/(2 − α) / 10, α at most
+/// the equal-variance one: the rate is learned ten times slower than the
+/// offset, so that heading-dependent residuals met while turning are not
+/// taken for drift. The output `ψ_att + o` (ψ_att: the propagated yaw, see
+/// [`crate::propagation`]) is continuous between magnetometer samples,
+/// averages their noise and heading-dependent residuals over τ, and
+/// follows a constant drift without lag.
 ///
 /// Variance: the model's own per-sample variance, scaled by how much the
 /// fusion lowers the error. While training, the offset is the fused output's
@@ -187,6 +192,8 @@ struct HeadingFusion {
     sample_ms_rad2: f64,
     /// Training samples scored into the means.
     scored: u32,
+    /// Σ of the fused samples' inverse variances, each decayed over τ.
+    weight_sum: f64,
     /// Growth of the error variance with time since the last training
     /// sample, rad²/s, as [`Ageing`] measured it.
     growth_rad2_s: Option<f64>,
@@ -215,6 +222,7 @@ impl HeadingFusion {
             fused_ms_rad2: 0.0,
             sample_ms_rad2: 0.0,
             scored: 0,
+            weight_sum: 0.0,
             growth_rad2_s: None,
             last_trained_t_s: None,
             extra_variance_rad2: 0.0,
@@ -255,12 +263,17 @@ impl HeadingFusion {
                 let dt = t_s - self.last_t_s;
                 let predicted = prev + self.rate_rad_s * dt;
                 let nu = angle::diff(z, predicted);
-                // A sample with a systematic error on top (an anomaly)
-                // counts for less, by inverse variance.
-                let v = est.variance_rad2.max(1e-12);
-                let weight = v / (v + extra_variance_rad2.max(0.0));
-                let alpha = weight * (1.0 - (-dt / self.tau_s).exp());
-                let beta = 0.1 * alpha * alpha / (2.0 - alpha);
+                // An average over τ weighted by inverse variance: a sample
+                // with a systematic error on top (an anomaly) counts for
+                // less, and so do those of a model still learning, which
+                // the ready model's samples soon outweigh.
+                let w = 1.0 / (est.variance_rad2 + extra_variance_rad2.max(0.0)).max(1e-12);
+                let alpha_tau = 1.0 - (-dt / self.tau_s).exp();
+                self.weight_sum = self.weight_sum * (1.0 - alpha_tau) + w;
+                let alpha = (w / self.weight_sum).clamp(0.0, 1.0);
+                // The rate is learned at τ's pace at most.
+                let a = alpha.min(alpha_tau);
+                let beta = 0.1 * a * a / (2.0 - a);
                 self.offset_rad = Some(angle::wrap_pi(predicted + alpha * nu));
                 self.rate_rad_s =
                     (self.rate_rad_s + beta * nu / dt).clamp(-MAX_DRIFT_RAD_S, MAX_DRIFT_RAD_S);
@@ -269,6 +282,8 @@ impl HeadingFusion {
             _ => {
                 self.offset_rad = Some(z);
                 self.rate_rad_s = 0.0;
+                self.weight_sum =
+                    1.0 / (est.variance_rad2 + extra_variance_rad2.max(0.0)).max(1e-12);
             }
         }
         if scored {
@@ -797,10 +812,19 @@ impl Bridge {
             return;
         }
         let hold_s = self.cfg.input.max_attitude_age_s;
-        if let Some(jump) =
-            self.reference
-                .on_attitude(t_s, a.yaw_rad, a.euler_yaw_rate_rad_s, hold_s)
-        {
+        let jump = self
+            .reference
+            .on_attitude(t_s, a.yaw_rad, a.euler_yaw_rate_rad_s, hold_s);
+        // The fused heading is carried with motion, not with the autopilot's
+        // corrections: checked against the gyro without GPS, and at a jump
+        // (a reset of its yaw) always.
+        self.propagation.on_attitude(
+            t_s,
+            a.yaw_rad,
+            a.euler_yaw_rate_rad_s,
+            self.gps.state() != GpsState::Healthy || jump.is_some(),
+        );
+        if let Some(jump) = jump {
             self.counters.attitude_jumps += 1;
             let ready = self.readiness.verdict().is_ok();
             self.reference.on_jump(jump, ready);
@@ -811,12 +835,6 @@ impl Bridge {
                 },
             });
         }
-        self.propagation.on_attitude(
-            t_s,
-            a.yaw_rad,
-            a.euler_yaw_rate_rad_s,
-            self.gps.state() != GpsState::Healthy,
-        );
         self.attitudes.push(Attitude {
             t_s,
             roll_rad: a.roll_rad,
@@ -1309,8 +1327,13 @@ mod tests {
             assert!(var > 0.0 && var.is_finite());
             if let Some((p_yaw, p_truth)) = prev {
                 // Between two outputs the heading moves as the vehicle does.
+                // Scored after the first 10 s: the first samples start a
+                // running mean (a step of half the second sample's noise),
+                // and no heading is sent before 150 have trained the model.
                 let step = angle::diff(yaw, p_yaw) - angle::diff(truth, p_truth);
-                max_step_err = max_step_err.max(step.abs());
+                if t > 10.0 {
+                    max_step_err = max_step_err.max(step.abs());
+                }
             }
             prev = Some((yaw, truth));
             last_err = angle::diff(yaw, truth);
@@ -1320,7 +1343,7 @@ mod tests {
 
     #[test]
     fn fused_output_moves_with_the_vehicle_and_follows_the_autopilots_drift() {
-        let (step, _) = fused_run(5.0, 30.0);
+        let (step, _) = fused_run(5.0, 40.0);
         // A staircase would jump by the 1 Hz sample's noise (0.5°) and the
         // drift; the fused output steps by what the motion did, within 0.25°.
         assert!(step < 0.25, "largest step error {step}°");
@@ -1328,7 +1351,7 @@ mod tests {
         let (_, err) = fused_run(5.0, 120.0);
         assert!(err < 0.3, "error after 120 s {err}°");
         // Without fusion each sample is carried alone: jumps of the noise.
-        let (step0, _) = fused_run(0.0, 30.0);
+        let (step0, _) = fused_run(0.0, 40.0);
         assert!(step0 > step, "tau 0: {step0}° vs {step}°");
     }
 

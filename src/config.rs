@@ -229,7 +229,7 @@ impl Default for OutputConfig {
             rate_hz: 10.0,
             send: SendPolicy::Outage,
             component_id: 197,
-            fusion_tau_s: 5.0,
+            fusion_tau_s: 15.0,
             switch_source_set: false,
             source_set_outage: 2,
             source_set_gps: 1,

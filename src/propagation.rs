@@ -13,7 +13,8 @@
 //! is not followed.
 //!
 //! The propagated yaw is `ψ_att + d`: `d` gathers what was not followed. It
-//! is constant while GPS is healthy, so the fusion's offset to it is learned
+//! is constant while GPS is healthy (but for a jump of the autopilot's yaw,
+//! a reset, which is checked too), so the fusion's offset to it is learned
 //! as before.
 
 use crate::angle;
