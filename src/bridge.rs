@@ -19,7 +19,7 @@ use crate::compensator::{self, CompInput, Compensator, Estimate};
 use crate::config::{Config, SendPolicy};
 use crate::gps::{GpsFail, GpsHealth, GpsState};
 use crate::heading::{self, EarthField};
-use crate::propagation::YawPropagation;
+use crate::propagation::{Check, YawPropagation};
 use crate::readiness::{NotReady, Readiness};
 use crate::state::{BridgeState, StateError, FORMAT_VERSION};
 use crate::telemetry::{self, BootClock, CompassId, MagSample, Telemetry};
@@ -817,13 +817,17 @@ impl Bridge {
             .on_attitude(t_s, a.yaw_rad, a.euler_yaw_rate_rad_s, hold_s);
         // The fused heading is carried with motion, not with the autopilot's
         // corrections: checked against the gyro without GPS, and at a jump
-        // (a reset of its yaw) always.
-        self.propagation.on_attitude(
-            t_s,
-            a.yaw_rad,
-            a.euler_yaw_rate_rad_s,
-            self.gps.state() != GpsState::Healthy || jump.is_some(),
-        );
+        // (a reset of its yaw) always; the gyro alone while the autopilot
+        // realigns on a GPS that came back.
+        let check = if self.gps.returning() {
+            Check::Gyro
+        } else if self.gps.state() != GpsState::Healthy || jump.is_some() {
+            Check::Bounded
+        } else {
+            Check::Follow
+        };
+        self.propagation
+            .on_attitude(t_s, a.yaw_rad, a.euler_yaw_rate_rad_s, check);
         if let Some(jump) = jump {
             self.counters.attitude_jumps += 1;
             let ready = self.readiness.verdict().is_ok();

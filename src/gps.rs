@@ -61,6 +61,12 @@ impl GpsHealth {
         self.state
     }
 
+    /// Reports pass again after an outage, not yet for long enough to be
+    /// trusted: the autopilot is realigning its estimate on them.
+    pub fn returning(&self) -> bool {
+        self.state == GpsState::Lost && self.passing_since_s.is_some()
+    }
+
     /// The checks one report must pass (EKF3's, where the field is reported).
     pub fn check(&self, r: &GpsReport) -> Result<(), GpsFail> {
         let c = &self.cfg;

@@ -12,6 +12,10 @@
 //! ATTITUDE's increment beyond that bound is the estimator's correction, and
 //! is not followed.
 //!
+//! When GPS comes back the autopilot swings its yaw back onto it within
+//! seconds, however the vehicle moves: until GPS is trusted again the yaw
+//! is carried with the gyro alone.
+//!
 //! The propagated yaw is `ψ_att + d`: `d` gathers what was not followed. It
 //! is constant while GPS is healthy (but for a jump of the autopilot's yaw,
 //! a reset, which is checked too), so the fusion's offset to it is learned
@@ -23,6 +27,17 @@ use crate::angle;
 /// have changed in between, nothing bounds the gyro's error.
 const MAX_DT_S: f64 = 1.0;
 
+/// How far ATTITUDE's yaw increments are followed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Check {
+    /// As they are (GPS is healthy: ATTITUDE is the reference).
+    Follow,
+    /// Up to what the gyro explains and the trapezoid's bound.
+    Bounded,
+    /// The gyro's trapezoid alone.
+    Gyro,
+}
+
 #[derive(Debug, Clone, Default)]
 pub struct YawPropagation {
     /// The previous ATTITUDE: time, yaw, yaw angle rate.
@@ -32,21 +47,28 @@ pub struct YawPropagation {
 }
 
 impl YawPropagation {
-    /// An ATTITUDE at `t_s` with `yaw` and the yaw angle's rate `rate`;
-    /// `checked`: hold the increments to what the gyro explains (GPS is not
-    /// healthy).
-    pub fn on_attitude(&mut self, t_s: f64, yaw: f64, rate: f64, checked: bool) {
+    /// An ATTITUDE at `t_s` with `yaw` and the yaw angle's rate `rate`,
+    /// its increment followed as `check` says.
+    pub fn on_attitude(&mut self, t_s: f64, yaw: f64, rate: f64, check: Check) {
         let last = self.last.replace((t_s, yaw, rate));
         let Some((t0, yaw0, rate0)) = last else {
             return;
         };
         let dt = t_s - t0;
-        if !(checked && dt > 0.0 && dt <= MAX_DT_S && rate.is_finite() && rate0.is_finite()) {
+        if !(check != Check::Follow
+            && dt > 0.0
+            && dt <= MAX_DT_S
+            && rate.is_finite()
+            && rate0.is_finite())
+        {
             return;
         }
         let explained = 0.5 * (rate0 + rate) * dt;
         let unexplained = angle::diff(angle::diff(yaw, yaw0), explained);
-        let bound = (rate - rate0).abs() * dt;
+        let bound = match check {
+            Check::Gyro => 0.0,
+            _ => (rate - rate0).abs() * dt,
+        };
         let followed = unexplained.clamp(-bound, bound);
         if followed.is_finite() {
             self.d_rad = angle::wrap_pi(self.d_rad + followed - unexplained);
@@ -71,7 +93,7 @@ mod tests {
     /// at 10 Hz for 60 s, its yaw off the motion by `correction(t)`: the
     /// propagated yaw's error against the motion at the end.
     fn run(
-        checked: bool,
+        check: Check,
         truth: impl Fn(f64) -> f64,
         rate: impl Fn(f64) -> f64,
         correction: impl Fn(f64) -> f64,
@@ -81,7 +103,7 @@ mod tests {
         for k in 0..=600 {
             let t = k as f64 * 0.1;
             let att = angle::wrap_pi(truth(t) + correction(t));
-            p.on_attitude(t, att, rate(t), checked);
+            p.on_attitude(t, att, rate(t), check);
             err = angle::diff(p.yaw(att), angle::wrap_pi(truth(t)));
         }
         err
@@ -92,8 +114,8 @@ mod tests {
         // Turning at 3°/s; 0.08°/s of drift for 60 s: 4.8° in ATTITUDE, none in the gyro.
         let (truth, rate) = (|t: f64| deg(3.0) * t, |_| deg(3.0));
         let drift = |t: f64| deg(0.08) * t;
-        assert!(run(true, truth, rate, drift).abs() < deg(0.01));
-        assert!((run(false, truth, rate, drift) - deg(4.8)).abs() < deg(0.01));
+        assert!(run(Check::Bounded, truth, rate, drift).abs() < deg(0.01));
+        assert!((run(Check::Follow, truth, rate, drift) - deg(4.8)).abs() < deg(0.01));
     }
 
     #[test]
@@ -109,16 +131,16 @@ mod tests {
         }
         let gyro_err = angle::diff(gyro - deg(90.0), truth(60.0));
         assert!(gyro_err.abs() > deg(0.1), "{}", gyro_err.to_degrees());
-        let e = run(true, truth, rate, |_| 0.0);
+        let e = run(Check::Bounded, truth, rate, |_| 0.0);
         assert!(e.abs() < deg(0.01), "{}", e.to_degrees());
     }
 
     #[test]
     fn a_gap_or_a_rate_no_gyro_gives_carries_the_attitude_as_it_is() {
         let mut p = YawPropagation::default();
-        p.on_attitude(0.0, 0.0, 0.0, true);
-        p.on_attitude(2.0, deg(10.0), 0.0, true);
-        p.on_attitude(2.1, deg(20.0), f64::NAN, true);
+        p.on_attitude(0.0, 0.0, 0.0, Check::Gyro);
+        p.on_attitude(2.0, deg(10.0), 0.0, Check::Gyro);
+        p.on_attitude(2.1, deg(20.0), f64::NAN, Check::Gyro);
         assert_eq!(p.yaw(deg(20.0)), deg(20.0));
     }
 }
