@@ -3,9 +3,8 @@
 //! back when GPS returns), three seeds per scenario, the default model.
 //!
 //! The band is 60–75 % of sent headings within 1σ and ≥ 93 % within
-//! 2σ. Measured on these seeds (pooled): copter survey 79 % / 96 %, car loop
-//! 53 % / 84 %. The copter meets the 2σ target and is slightly conservative
-//! at 1σ; the car loop misses both: its outage error is a heading-dependent
+//! 2σ. Measured on these seeds (pooled): copter survey 84 % / 100 %, car loop
+//! 54 % / 84 %. The copter meets the 2σ target and is conservative at 1σ; the car loop misses both: its outage error is a heading-dependent
 //! bias that the errors seen while training do not show. The car's bounds
 //! below guard that level, they are not the target (README, Accuracy:
 //! Uncertainty).
