@@ -236,8 +236,9 @@ impl FieldModel {
     }
 
     /// A restored state that can be trained and predicted from: a fit of
-    /// the right shape and finite variances (`heading_var` is a running
-    /// estimate that may dip below zero; `predict` floors it).
+    /// the right shape and finite variances (`heading_var` is floored at 0
+    /// now, but a state saved before may hold a negative one; `predict`
+    /// floors it).
     pub fn is_valid(&self) -> bool {
         self.fit.is_valid(3)
             && self.noise_var.iter().all(|v| v.is_finite() && *v >= 0.0)

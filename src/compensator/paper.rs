@@ -397,8 +397,8 @@ pub struct PaperNet {
     buffer: ReplayBuffer,
     /// Accepted new samples per heading sector, for the gate's warm-up.
     coverage: Vec<u64>,
-    /// `R̂`: EWMA of `ν² − H P Hᵀ` over new samples, rad²; may dip below 0
-    /// early on, and is floored where it is used.
+    /// `R̂`: EWMA of `ν² − H P Hᵀ` over new samples, rad², floored at 0 (a
+    /// state saved before may hold a negative one; it is floored where used).
     innovation_var: f64,
     /// The fallback's evidence: per heading sector, the EWMA of the unit
     /// vector `(cos e, sin e)` of the raw heading's error `e = diff(d, m)`.
@@ -480,7 +480,8 @@ impl TryFrom<PaperNetState> for PaperNet {
         if st.coverage.len() != st.cfg.buffer_sectors {
             return bad("coverage: wrong sector count");
         }
-        // `R̂` may dip below 0 early on (see the field's docs): only finite is required.
+        // `R̂` is floored at 0 now, but a state saved before may hold a
+        // negative one: only finite is required.
         if !st.innovation_var.is_finite() {
             return bad("innovation variance: not finite");
         }
