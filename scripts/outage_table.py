@@ -8,6 +8,12 @@ prints a markdown table pooled over the seeds: sent RMS / max per model, and
 the default model's share of sent headings within 1 sigma and 2 sigma.
 
 usage: scripts/outage_table.py [--seeds 11,12,13,14,15,16] [--bin target/release/magbridge]
+           [--json-in EVAL.json] [--write docs/accuracy.md [--section NAME]]
+
+--json-in   use the rows of a saved `magbridge evaluate --json` over logs named
+            SCENARIO_sSEED_START-END.tlog instead of simulating and evaluating
+--write     also replace the doc's section between `<!-- NAME -->` and
+            `<!-- /NAME -->` (NAME: --section, default outage_table) with the table
 """
 import argparse
 import collections
@@ -19,6 +25,9 @@ import sys
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from evaluate_table import write_section  # noqa: E402
+
 SCENARIOS = ["car-loop", "figure8", "copter-survey", "plane-orbit"]
 OUTAGES = ["250:370", "360:480", "480:600"]
 MODELS = ["raw", "paper", "deviation5", "field", "hybrid", "residual"]
@@ -29,7 +38,25 @@ def main():
     ap.add_argument("--seeds", default="11,12,13,14,15,16")
     ap.add_argument("--bin", default="target/release/magbridge")
     ap.add_argument("--default-model", default="field")
+    ap.add_argument("--json-in")
+    ap.add_argument("--write")
+    ap.add_argument("--section", default="outage_table")
     a = ap.parse_args()
+    if a.json_in:
+        with open(a.json_in) as f:
+            rows = json.load(f)
+    else:
+        rows = simulate_and_evaluate(a)
+    body = table(rows, a.default_model)
+    sys.stdout.write(body)
+    if a.write:
+        command = "python3 scripts/outage_table.py"
+        if a.seeds != "11,12,13,14,15,16":
+            command += " --seeds " + a.seeds
+        write_section(a.write, a.section, body, command)
+
+
+def simulate_and_evaluate(a):
     seeds = [int(s) for s in a.seeds.split(",")]
     with tempfile.TemporaryDirectory() as d:
         jobs = []
@@ -47,14 +74,18 @@ def main():
         logs = sorted(os.path.join(d, f) for f in os.listdir(d) if f.endswith(".tlog"))
         subprocess.run([a.bin, "evaluate", *logs, "--models", ",".join(MODELS), "--json", js],
                        check=True, capture_output=True)
-        rows = json.load(open(js))
+        with open(js) as f:
+            return json.load(f)
+
+
+def table(rows, default_model):
     agg = collections.defaultdict(list)
     for r in rows:
         name = os.path.basename(r["log"])
         sc, o = name.split("_")[0], name.rsplit("_", 1)[1].removesuffix(".tlog")
         agg[(sc, o, r["model"])].append(r)
-    print(f"| scenario | outage (s) | runs | {' | '.join(MODELS)} | {a.default_model} within 1σ / 2σ |")
-    print("|---|---|---|" + "---|" * len(MODELS) + "---|")
+    out = [f"| scenario | outage (s) | runs | {' | '.join(MODELS)} | {default_model} within 1σ / 2σ |",
+           "|---|---|---|" + "---|" * len(MODELS) + "---|"]
     for sc in SCENARIOS:
         for o in OUTAGES:
             o = o.replace(":", "-")
@@ -67,16 +98,17 @@ def main():
                 n = sum(x["sent"] for x in v)
                 rms = math.sqrt(sum(x["sent_rms"] ** 2 * x["sent"] for x in v) / n)
                 cells.append(f"{rms:.2f} / {max(x['sent_max'] for x in v):.2f}")
-            f = [x for x in agg[(sc, o, a.default_model)] if x.get("sent")]
+            f = [x for x in agg[(sc, o, default_model)] if x.get("sent")]
             n = sum(x["sent"] for x in f)
             cov = "-"
             if n:
                 c1 = sum(x["within_1sigma"] * x["sent"] for x in f) / n
                 c2 = sum(x["within_2sigma"] * x["sent"] for x in f) / n
                 cov = f"{c1 * 100:.0f} % / {c2 * 100:.0f} %"
-            print(f"| {sc} | {o.replace('-', '–')} | {len(agg[(sc, o, a.default_model)])} | "
-                  + " | ".join(cells) + f" | {cov} |")
-    print("\n(`-`: a run where the model never became ready, or sent nothing)")
+            out.append(f"| {sc} | {o.replace('-', '–')} | {len(agg[(sc, o, default_model)])} | "
+                       + " | ".join(cells) + f" | {cov} |")
+    out.append("\n(`-`: a run where the model never became ready, or sent nothing)")
+    return "\n".join(out) + "\n"
 
 
 if __name__ == "__main__":
