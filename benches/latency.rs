@@ -13,12 +13,12 @@
 
 use std::time::{Duration, Instant};
 
-use magbridge::bridge::{Bridge, NoObserver};
 use magbridge::config::Config;
+use magbridge::core::bridge::{Bridge, NoObserver};
 use magbridge::live;
-use magbridge::live::standin::records_from_tlog;
+use magbridge::live::store::StateStore;
+use magbridge::sim::standin::records_from_tlog;
 use magbridge::sim::{self, Scenario, SimOptions};
-use magbridge::state::StateStore;
 use magbridge::tlog::{Frame, TlogWriter};
 use tokio::net::UdpSocket;
 
@@ -81,7 +81,7 @@ fn vpe_usec(datagram: &[u8]) -> Option<u64> {
     Some(u64::from_le_bytes(b))
 }
 
-fn expected_usec(out: &[magbridge::bridge::Outgoing]) -> Option<u64> {
+fn expected_usec(out: &[magbridge::core::bridge::Outgoing]) -> Option<u64> {
     out.iter().find_map(|o| match &o.msg {
         mavlink::dialects::ardupilotmega::MavMessage::VISION_POSITION_ESTIMATE(v) => Some(v.usec),
         _ => None,

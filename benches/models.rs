@@ -5,9 +5,9 @@
 //! ones in turn.
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use magbridge::compensator::{build, CompInput};
 use magbridge::config::{CompensatorConfig, ModelKind};
-use magbridge::{angle, heading};
+use magbridge::estimator::compensator::{build, CompInput};
+use magbridge::estimator::{angle, heading};
 
 const NED: [f64; 3] = [240.0, 50.0, -520.0];
 

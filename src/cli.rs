@@ -146,11 +146,11 @@ fn demo() -> anyhow::Result<()> {
         .enable_all()
         .build()
         .context("cannot start the async runtime")?;
-    let sopts = crate::live::standin::StandinOptions {
+    let sopts = crate::sim::standin::StandinOptions {
         speed: DEMO_SPEED,
         ..Default::default()
     };
-    let (report, summary) = rt.block_on(crate::live::standin::play_to_run(
+    let (report, summary) = rt.block_on(crate::sim::standin::play_to_run(
         records,
         cfg,
         &sopts,
@@ -166,7 +166,7 @@ fn demo() -> anyhow::Result<()> {
     Ok(())
 }
 
-fn demo_summary(r: &crate::live::standin::StandinReport, s: &crate::live::RunSummary) -> String {
+fn demo_summary(r: &crate::sim::standin::StandinReport, s: &crate::live::RunSummary) -> String {
     use std::fmt::Write as _;
     let mut o = String::new();
     let ours: Vec<_> = r.heartbeats.iter().filter(|h| h.1 == 197).collect();
@@ -189,7 +189,7 @@ fn demo_summary(r: &crate::live::standin::StandinReport, s: &crate::live::RunSum
             .map_or("-".into(), |v| format!("{v:.2}°")),
         if s.ready { "ready" } else { "not ready" }
     );
-    let fmt = |e: &crate::report::ErrorStats| {
+    let fmt = |e: &crate::replay::report::ErrorStats| {
         let m = e.summary();
         match (m.rms, m.max_abs) {
             (Some(rms), Some(max)) => format!("{rms:.2}° / {max:.2}°   (n = {})", m.n),
@@ -352,17 +352,16 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         } => {
             let cfg = load_config(config.as_deref())?;
             let models = match models {
-                Some(m) => {
-                    crate::evaluate::parse_models(&m).map_err(|e| anyhow!("--models {e}"))?
-                }
+                Some(m) => crate::replay::evaluate::parse_models(&m)
+                    .map_err(|e| anyhow!("--models {e}"))?,
                 None => crate::config::ModelKind::ALL.to_vec(),
             };
-            let rows = crate::evaluate::evaluate(&cfg, &logs, &models, mask_tail)?;
+            let rows = crate::replay::evaluate::evaluate(&cfg, &logs, &models, mask_tail)?;
             if let Some(p) = json {
                 let text = serde_json::to_string_pretty(&rows)?;
                 std::fs::write(&p, text + "\n").with_context(|| p.display().to_string())?;
             }
-            print!("{}", crate::evaluate::table(&rows));
+            print!("{}", crate::replay::evaluate::table(&rows));
             Ok(())
         }
         Command::Distort {
@@ -371,8 +370,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             hard,
             soft,
         } => {
-            let h = crate::distort::parse_hard(&hard).map_err(|e| anyhow!("--hard {e}"))?;
-            let s = crate::distort::parse_soft(&soft).map_err(|e| anyhow!("--soft {e}"))?;
+            let h = crate::tlog::distort::parse_hard(&hard).map_err(|e| anyhow!("--hard {e}"))?;
+            let s = crate::tlog::distort::parse_soft(&soft).map_err(|e| anyhow!("--soft {e}"))?;
             if input.is_dir() {
                 return Err(anyhow!(
                     "{}: is a directory, expected a .tlog file",
@@ -383,7 +382,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             let tmp = out.with_extension("tlog.partial");
             let w = File::create(&tmp).with_context(|| tmp.display().to_string())?;
             let stats =
-                crate::distort::distort(std::io::BufReader::new(r), BufWriter::new(w), h, s)
+                crate::tlog::distort::distort(std::io::BufReader::new(r), BufWriter::new(w), h, s)
                     .map_err(|e| anyhow!("{}: {e}", input.display()))?;
             std::fs::rename(&tmp, &out).with_context(|| out.display().to_string())?;
             println!("{}: {stats:?}", out.display());

@@ -3,61 +3,52 @@
 //! over MAVLink when GPS is lost.
 //!
 //! # Layout
-//! - [`anomaly`]: a field that departs from the WMM and from what was learned: inflate
-//!   the variance, or stop sending heading.
-//! - [`angle`]: wrap, difference, circular mean, interpolation on the circle.
-//! - [`tlog`]: `.tlog` records (UNIX µs + raw MAVLink packet): frames, a resynchronising
-//!   streaming decoder and reader, writer.
-//! - [`distort`]: copies a tlog with hard- and soft-iron errors added to every magnetometer
-//!   vector, to test compensators on simulator logs.
-//! - [`telemetry`]: the boundary: MAVLink messages to typed domain samples, the boot clock.
-//! - [`heading`]: tilt compensation, magnetic heading, WMM declination.
-//! - [`align`]: attitude interpolated to the magnetometer's time.
-//! - [`gps`]: the GPS health state machine.
-//! - [`compensator`]: the compensator trait and the models behind it
-//!   ([`compensator::paper`]: the paper's network trained by a global EKF;
-//!   [`compensator::deviation`]: the five-term deviation curve by recursive least squares;
-//!   [`compensator::field`]: online hard/soft-iron and current calibration against the
-//!   WMM field; [`compensator::hybrid`]: the field calibration, then a heading
-//!   model on what it leaves; [`compensator::wls`]: the regularised weighted least squares both fit with).
-//! - [`wavelet`]: causal sliding-window Daubechies wavelet denoiser, one per field axis.
-//! - [`readiness`]: when a model has earned the right to send heading.
-//! - [`bridge`]: the sans-I/O core: message in, messages to send out.
-//! - [`state`]: the saved state (model, readiness, position, declination, vehicle and compass)
-//!   and its atomic file in `state.dir`.
-//! - [`live`]: the live bridge (`magbridge run`): the core on a MAVLink link with tokio,
-//!   heartbeats, stream requests, source-set switching, link faults
-//!   ([`live::citizen`]: those duties sans-I/O; [`live::signing`]: MAVLink 2 signing;
-//!   [`live::standin`]: a stand-in autopilot over UDP, which can sign and bring a spoofer).
-//! - [`evaluate`]: every log with every model, in one table.
-//! - [`replay`]: a tlog through the core, scored against truth; [`report`] and [`plot`] show it.
-//! - [`sim`]: the simulator that writes ArduPilot-like telemetry logs with SIMSTATE truth.
-//! - [`config`], [`config_error`]: the TOML configuration and its checks.
-//! - [`rng`]: SplitMix64, a tiny seedable PRNG for initialisation, the simulator and tests.
+//! Each layer imports only the ones below it: `cli` → `live` / `replay` / `sim`
+//! → `core` → `config` → `estimator`; `tlog` sits beside `core`.
+//! - [`estimator`]: pure, no MAVLink, tokio or files: typed samples in, a heading and
+//!   its variance out.
+//!   - [`estimator::samples`]: the typed samples (magnetometer, attitude, GPS, position).
+//!   - [`estimator::angle`]: wrap, difference, circular mean, interpolation on the circle.
+//!   - [`estimator::heading`]: tilt compensation, magnetic heading, WMM declination.
+//!   - [`estimator::align`]: attitude interpolated to the magnetometer's time.
+//!   - [`estimator::propagation`]: the autopilot's yaw change between two times.
+//!   - [`estimator::fusion`]: compensated headings fused with the short-term yaw change.
+//!   - [`estimator::reference_guard`]: the training reference held through yaw and GPS
+//!     position jumps.
+//!   - [`estimator::wavelet`]: causal sliding-window Daubechies denoiser, one per field axis.
+//!   - [`estimator::anomaly`]: a field that departs from the WMM and from what was
+//!     learned: inflate the variance, or stop sending heading.
+//!   - [`estimator::ageing`]: a frozen model's variance grows with time since training.
+//!   - [`estimator::readiness`]: when a model has earned the right to send heading.
+//!   - [`estimator::gps`]: the GPS health state machine and its `[gps]` section.
+//!   - [`estimator::compensator`]: the compensator trait, `ModelKind`, `[compensator]`,
+//!     and the models: `raw`, `paper` (the paper's network, global EKF), `deviation`
+//!     (five-term curve), `field` (hard/soft iron and current against the WMM),
+//!     `hybrid`, `residual`, and `wls` (the least squares two of them fit with).
+//!   - [`estimator::config_check`]: the value checks' error (`key = value: must be ...`).
+//!   - [`estimator::rng`]: seedable PRNGs (SplitMix64; xoshiro256** streams for the
+//!     simulator).
+//! - [`config`]: the TOML configuration; composes the sections the modules own.
+//! - [`core`]: the sans-I/O session: [`core::telemetry`] (MAVLink to samples, the boot
+//!   clock), [`core::bridge`] (message in, messages out), [`core::citizen`]
+//!   (heartbeat, stream requests, source-set switch), [`core::state`] (the saved
+//!   state's type and JSON).
+//! - [`live`]: the live bridge (`magbridge run`) on tokio: links, reconnects, signals;
+//!   [`live::store`] (the state file and the one atomic writer), [`live::signing`]
+//!   (MAVLink 2 signing).
+//! - [`replay`]: a tlog through the core, scored against truth; [`replay::evaluate`]
+//!   (every log with every model, one table), [`replay::report`], [`replay::plot`].
+//! - [`tlog`]: `.tlog` records: frames, a resynchronising sans-I/O decoder, reader,
+//!   writer; [`tlog::distort`] adds hard- and soft-iron errors to a log.
+//! - [`sim`]: the simulator that writes ArduPilot-like logs with SIMSTATE truth;
+//!   [`sim::standin`]: a stand-in autopilot over UDP (can sign, can bring a spoofer).
 //! - [`cli`]: the command line.
 
-pub mod ageing;
-pub mod align;
-pub mod angle;
-pub mod anomaly;
-pub mod bridge;
 pub mod cli;
-pub mod compensator;
 pub mod config;
-pub mod config_error;
-pub mod distort;
-pub mod evaluate;
-pub mod gps;
-pub mod heading;
+pub mod core;
+pub mod estimator;
 pub mod live;
-pub mod plot;
-pub mod propagation;
-pub mod readiness;
 pub mod replay;
-pub mod report;
-pub mod rng;
 pub mod sim;
-pub mod state;
-pub mod telemetry;
 pub mod tlog;
-pub mod wavelet;

@@ -6,8 +6,8 @@ mod common;
 
 use std::path::Path;
 
-use magbridge::angle;
 use magbridge::config::Config;
+use magbridge::estimator::angle;
 use magbridge::sim::{Anomaly, Scenario, SimOptions};
 
 use common::{play, Recorder};
@@ -19,7 +19,7 @@ const ANOMALY: Anomaly = Anomaly {
     strength_mgauss: 150.0,
 };
 
-fn run(model: &str) -> (Recorder, magbridge::bridge::Counters) {
+fn run(model: &str) -> (Recorder, magbridge::core::bridge::Counters) {
     let opts = SimOptions {
         scenario: Scenario::CarLoop,
         seconds: None,

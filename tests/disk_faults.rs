@@ -12,13 +12,13 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use magbridge::bridge::{Bridge, NoObserver};
 use magbridge::config::Config;
-use magbridge::live::standin::{Standin, StandinOptions, StandinReport};
+use magbridge::core::bridge::{Bridge, NoObserver};
+use magbridge::estimator::rng::SplitMix64;
+use magbridge::live::store::{FileWriter, StateStore, STATE_FILE};
 use magbridge::live::{self, RunSummary};
-use magbridge::rng::SplitMix64;
+use magbridge::sim::standin::{Standin, StandinOptions, StandinReport};
 use magbridge::sim::{self, Scenario, SimOptions};
-use magbridge::state::{FileWriter, StateStore, STATE_FILE};
 use magbridge::tlog::Frame;
 
 const OUTAGE: (f64, f64) = (200.0, 250.0);
@@ -197,7 +197,7 @@ async fn a_deleted_or_replaced_state_dir_is_made_again() {
         std::fs::remove_file(&sd).unwrap();
         recreated
     };
-    let store = StateStore::new(&state_dir, Arc::new(magbridge::state::SyncWriter));
+    let store = StateStore::new(&state_dir, Arc::new(magbridge::live::store::SyncWriter));
     let ((r, s), recreated) = tokio::join!(
         play(cfg, Some(store), simulated(270.0, vec![OUTAGE])),
         meddle

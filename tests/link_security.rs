@@ -6,8 +6,8 @@
 //! train and send exactly what it does without the spoofer.
 
 use magbridge::config::Config;
-use magbridge::live::standin::{play_to_run, Spoofer, Standin, StandinOptions, StandinReport};
 use magbridge::live::{self, RunSummary};
+use magbridge::sim::standin::{play_to_run, Spoofer, Standin, StandinOptions, StandinReport};
 use magbridge::sim::{self, Scenario, SimOptions};
 use magbridge::tlog::Frame;
 

@@ -6,8 +6,8 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use magbridge::config::Config;
-use magbridge::live::standin::{play_to_run, StandinOptions, StandinReport};
 use magbridge::live::RunSummary;
+use magbridge::sim::standin::{play_to_run, StandinOptions, StandinReport};
 use magbridge::sim::{self, Scenario, SimOptions};
 use magbridge::tlog::Frame;
 

@@ -3,8 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
-use magbridge::bridge::{Bridge, NoObserver};
 use magbridge::config::Config;
+use magbridge::core::bridge::{Bridge, NoObserver};
 use magbridge::replay::{replay, ReplayOptions};
 use magbridge::sim::{simulate, Scenario, SimOptions};
 use magbridge::tlog::{TlogReader, TlogWriter};

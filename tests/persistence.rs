@@ -5,13 +5,14 @@
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use magbridge::bridge::{Bridge, Event, Observer};
 use magbridge::config::Config;
-use magbridge::live::standin::{play_to_run, Standin, StandinOptions, StandinReport};
+use magbridge::core::bridge::{Bridge, Event, Observer};
+use magbridge::core::state::BridgeState;
+use magbridge::core::telemetry::CompassId;
+use magbridge::live::store::{StateStore, STATE_FILE};
 use magbridge::live::RunSummary;
+use magbridge::sim::standin::{play_to_run, Standin, StandinOptions, StandinReport};
 use magbridge::sim::{self, Scenario, SimOptions};
-use magbridge::state::{BridgeState, StateStore, STATE_FILE};
-use magbridge::telemetry::CompassId;
 use magbridge::tlog::Frame;
 
 fn simulated(seconds: f64) -> Vec<(u64, Frame)> {

@@ -13,8 +13,8 @@ use std::f32::consts::PI;
 use std::path::{Path, PathBuf};
 
 use magbridge::config::Config;
+use magbridge::replay::report::Report;
 use magbridge::replay::{replay, ReplayOptions};
-use magbridge::report::Report;
 use magbridge::tlog::{Frame, TlogReader, TlogWriter};
 use mavlink::dialects::ardupilotmega::MavMessage;
 

@@ -5,8 +5,8 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use magbridge::angle;
 use magbridge::config::Config;
+use magbridge::estimator::angle;
 use magbridge::replay::{replay, ReplayOptions};
 use magbridge::tlog::TlogReader;
 use mavlink::dialects::ardupilotmega::{GpsFixType, MavMessage};
@@ -17,7 +17,7 @@ fn log(name: &str) -> PathBuf {
         .join(name)
 }
 
-fn run(name: &str, outages: &[(f64, f64)]) -> magbridge::report::Report {
+fn run(name: &str, outages: &[(f64, f64)]) -> magbridge::replay::report::Report {
     let opts = ReplayOptions {
         outages: outages.to_vec(),
         ..Default::default()

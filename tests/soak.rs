@@ -21,9 +21,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use magbridge::angle;
-use magbridge::heading;
-use magbridge::rng::SplitMix64;
+use magbridge::estimator::angle;
+use magbridge::estimator::heading;
+use magbridge::estimator::rng::SplitMix64;
 use magbridge::tlog::Frame;
 use mavlink::dialects::ardupilotmega::*;
 use mavlink::{MavHeader, MavlinkVersion};

@@ -7,9 +7,8 @@
 //! to send. [`run`] takes the link's URL and a shutdown future, so a test runs
 //! the whole program against a stand-in autopilot ([`standin`]).
 
-pub mod citizen;
 pub mod signing;
-pub mod standin;
+pub mod store;
 
 use std::future::Future;
 use std::path::{Path, PathBuf};
@@ -25,12 +24,13 @@ use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
 use tokio::time::Instant;
 
-use crate::bridge::{Bridge, Event, Observer, Outgoing};
 use crate::config::Config;
-use crate::gps::GpsState;
-use crate::state::{StateError, StateStore};
-use citizen::{RateMonitor, SourceSwitch, StreamRequests};
+use crate::core::bridge::{Bridge, Event, Observer, Outgoing};
+use crate::core::citizen::{self, RateMonitor, SourceSwitch, StreamRequests};
+use crate::core::state::StateError;
+use crate::estimator::gps::GpsState;
 use signing::{LinkSigning, SigningError, Verdict};
+use store::StateStore;
 
 /// What `run` could not start with.
 #[derive(Debug, thiserror::Error)]
@@ -52,7 +52,7 @@ pub enum LiveError {
 /// What a run did, for the demo and the tests.
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct RunSummary {
-    pub counters: crate::bridge::Counters,
+    pub counters: crate::core::bridge::Counters,
     pub link: LinkCounters,
     /// Source sets commanded: (wall s since start, set, acknowledged).
     pub source_sets: Vec<(f64, u8, bool)>,
@@ -568,7 +568,7 @@ impl Saver {
         }
     }
 
-    async fn periodic(&mut self, st: crate::state::BridgeState) {
+    async fn periodic(&mut self, st: crate::core::state::BridgeState) {
         if self.pending.as_ref().is_some_and(|h| !h.is_finished()) {
             tracing::debug!("previous save still running: skipping this one");
             return;
@@ -578,7 +578,7 @@ impl Saver {
         self.pending = Some(tokio::task::spawn_blocking(move || store.save(&st)));
     }
 
-    async fn last(&mut self, st: crate::state::BridgeState) {
+    async fn last(&mut self, st: crate::core::state::BridgeState) {
         self.finish_pending().await;
         let r = self.store.save(&st);
         if r.is_ok() {
@@ -830,7 +830,7 @@ pub async fn run(
         .state
         .dir
         .as_deref()
-        .map(|d| StateStore::new(d, Arc::new(crate::state::SyncWriter)));
+        .map(|d| StateStore::new(d, Arc::new(store::SyncWriter)));
     run_with_store(cfg, url, store, shutdown).await
 }
 

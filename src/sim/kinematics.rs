@@ -52,7 +52,7 @@ pub(crate) fn specific_force_body(euler: [f64; 3], acc_ned: Vector3<f64>) -> Vec
 /// Magnetic heading of a body-frame field, levelled with roll and pitch: the
 /// same tilt compensation the bridge uses.
 pub(crate) fn tilt_compensated_heading(m: Vector3<f64>, roll: f64, pitch: f64) -> f64 {
-    crate::heading::magnetic_heading([m.x, m.y, m.z], roll, pitch)
+    crate::estimator::heading::magnetic_heading([m.x, m.y, m.z], roll, pitch)
 }
 
 /// Local flat-earth conversion from NED metres around a home point to
@@ -343,7 +343,10 @@ mod tests {
             let e = [roll, pitch, yaw];
             let m = body_to_ned(e).transpose() * b_ned;
             let h = tilt_compensated_heading(m, roll, pitch);
-            assert!(crate::angle::diff(h, yaw).abs() < 1e-9, "{e:?} gives {h}");
+            assert!(
+                crate::estimator::angle::diff(h, yaw).abs() < 1e-9,
+                "{e:?} gives {h}"
+            );
         }
     }
 

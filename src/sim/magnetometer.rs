@@ -18,7 +18,7 @@ use nalgebra::{Matrix3, Vector3};
 
 use super::kinematics::{rot_x, rot_y, rot_z, tilt_compensated_heading};
 use super::rng::{GaussMarkov, Rng};
-use crate::angle;
+use crate::estimator::angle;
 
 /// Which statistic of the level heading sweep the scaling aims at.
 #[derive(Debug, Clone, Copy)]

@@ -26,6 +26,7 @@ mod kinematics;
 mod magnetometer;
 mod rng;
 mod scenario;
+pub mod standin;
 mod telemetry;
 mod vehicles;
 
@@ -47,7 +48,7 @@ use world_magnetic_model::GeomagneticField;
 
 pub use scenario::{ParseScenarioError, Scenario};
 
-use crate::angle;
+use crate::estimator::angle;
 use crate::tlog::{Frame, TlogWriter};
 use kinematics::{tilt_compensated_heading, Geodetic};
 use magnetometer::{Field, MagModel};

@@ -15,7 +15,7 @@ use super::kinematics::{Geodetic, G};
 use super::rng::{GaussMarkov, Rng};
 use super::scenario::{BatterySpec, ImuSpec};
 use super::vehicles::Truth;
-use crate::angle;
+use crate::estimator::angle;
 
 /// Internal simulation rate; every message rate divides it.
 pub(crate) const TICK_HZ: u32 = 200;

@@ -17,7 +17,7 @@ use nalgebra::Vector3;
 
 use super::kinematics::{self, MoveProfile, NoiseOscillator, Tracker2, G};
 use super::rng::{GaussMarkov, Rng};
-use crate::angle;
+use crate::estimator::angle;
 
 /// The true state at one tick.
 #[derive(Debug, Clone, Copy)]

@@ -6,6 +6,7 @@
 //! stream them back with resynchronisation.
 
 mod decoder;
+pub mod distort;
 mod writer;
 
 pub use decoder::{

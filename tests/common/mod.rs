@@ -3,9 +3,9 @@
 
 #![allow(dead_code)] // each test crate uses its own part
 
-use magbridge::angle;
-use magbridge::bridge::{Bridge, Counters, Event, Observer};
 use magbridge::config::Config;
+use magbridge::core::bridge::{Bridge, Counters, Event, Observer};
+use magbridge::estimator::angle;
 use magbridge::sim::{simulate, SimOptions};
 use magbridge::tlog::{TlogReader, TlogWriter};
 

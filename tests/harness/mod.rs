@@ -9,10 +9,10 @@
 use std::path::Path;
 
 use arbitrary::{Result as ArbResult, Unstructured};
-use magbridge::bridge::{Bridge, NoObserver, Outgoing};
 use magbridge::config::{Config, ModelKind, SendPolicy};
-use magbridge::state;
-use magbridge::telemetry;
+use magbridge::core::bridge::{Bridge, NoObserver, Outgoing};
+use magbridge::core::state;
+use magbridge::core::telemetry;
 use magbridge::tlog::{Record, TlogDecoder, TlogReader};
 use mavlink::dialects::ardupilotmega::{
     GpsFixType, HighresImuUpdatedFlags, MavAutopilot, MavMessage, MavModeFlag, MavState,

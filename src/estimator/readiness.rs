@@ -5,8 +5,62 @@
 use std::collections::VecDeque;
 use std::fmt;
 
-use crate::angle;
-use crate::config::ReadinessConfig;
+use crate::estimator::angle;
+use serde::{Deserialize, Serialize};
+
+use crate::estimator::config_check::{check_range, ConfigError};
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReadinessConfig {
+    /// Training samples needed before output.
+    pub min_samples: u32,
+    /// Of the twelve 30° heading sectors, how many must have been trained.
+    pub min_sectors: u8,
+    /// Samples a sector needs to count as seen.
+    pub samples_per_sector: u32,
+    /// RMS of the recent pre-update innovations must be below this.
+    pub max_innovation_rms_deg: f64,
+    /// How many recent innovations the RMS is taken over.
+    pub window: u32,
+}
+
+impl Default for ReadinessConfig {
+    fn default() -> Self {
+        ReadinessConfig {
+            min_samples: 150,
+            min_sectors: 8,
+            samples_per_sector: 3,
+            max_innovation_rms_deg: 5.0,
+            window: 100,
+        }
+    }
+}
+
+impl ReadinessConfig {
+    /// Checks every value against its accepted range.
+    ///
+    /// # Errors
+    /// The first value out of range.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        check_range("readiness.min_samples", self.min_samples as f64, 1.0, 1e7)?;
+        check_range("readiness.min_sectors", self.min_sectors as f64, 0.0, 12.0)?;
+        check_range(
+            "readiness.samples_per_sector",
+            self.samples_per_sector as f64,
+            1.0,
+            1e6,
+        )?;
+        check_range(
+            "readiness.max_innovation_rms_deg",
+            self.max_innovation_rms_deg,
+            0.01,
+            90.0,
+        )?;
+        check_range("readiness.window", self.window as f64, 1.0, 100_000.0)?;
+        Ok(())
+    }
+}
 
 pub const SECTORS: usize = 12;
 

@@ -4,7 +4,7 @@
 
 use std::collections::VecDeque;
 
-use crate::angle;
+use crate::estimator::angle;
 
 /// An attitude on the core's clock.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]

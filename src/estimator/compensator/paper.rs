@@ -131,9 +131,9 @@ use serde::{Deserialize, Serialize};
 use std::f64::consts::{PI, TAU};
 
 use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome};
-use crate::angle;
-use crate::config_error::{ConfigError, Section};
-use crate::rng::SplitMix64;
+use crate::estimator::angle;
+use crate::estimator::config_check::{ConfigError, Section};
+use crate::estimator::rng::SplitMix64;
 
 /// Bins of raw heading (10° each) in which the blend counts training.
 const BLEND_BINS: usize = 36;

@@ -9,70 +9,9 @@ use mavlink::dialects::ardupilotmega::{GpsFixType, MavAutopilot, MavMessage, Mav
 use mavlink::MavHeader;
 
 use crate::config::CompassSource;
-
-/// Which compass a magnetometer sample came from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum CompassId {
-    RawImu,
-    ScaledImu2,
-    ScaledImu3,
-    HighresImu,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct MagSample {
-    /// Autopilot boot time of the sample, when the message carries one.
-    pub boot_s: Option<f64>,
-    pub compass: CompassId,
-    pub field_body_mgauss: [f64; 3],
-    /// Body rates from the same IMU message, when it has them.
-    pub gyro_rad_s: Option<[f64; 3]>,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct AttitudeSample {
-    pub boot_s: f64,
-    pub roll_rad: f64,
-    pub pitch_rad: f64,
-    pub yaw_rad: f64,
-    /// Body z rate (ATTITUDE.yawspeed).
-    pub yaw_rate_rad_s: f64,
-    /// Rate of change of the yaw angle itself, from the body rates:
-    /// ψ̇ = (q sin φ + r cos φ) / cos θ. NaN within 6° of ±90° pitch, where
-    /// yaw is not defined.
-    pub euler_yaw_rate_rad_s: f64,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct GpsReport {
-    pub boot_s: Option<f64>,
-    /// 0 no GPS, 1 no fix, 2 2D, 3 3D, 4 DGPS, 5 RTK float, 6 RTK fixed, 7 static, 8 PPP.
-    pub fix_type: u8,
-    pub satellites: Option<u8>,
-    pub hdop: Option<f64>,
-    pub h_acc_m: Option<f64>,
-    pub vel_acc_m_s: Option<f64>,
-    pub lat_deg: f64,
-    pub lon_deg: f64,
-    pub alt_m: f64,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PositionSample {
-    pub boot_s: f64,
-    pub lat_deg: f64,
-    pub lon_deg: f64,
-    pub alt_m: f64,
-}
-
-/// The simulator's true attitude (SIMSTATE): for evaluation only, never an input.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TruthSample {
-    pub roll_rad: f64,
-    pub pitch_rad: f64,
-    pub yaw_rad: f64,
-}
+pub use crate::estimator::samples::{
+    AttitudeSample, CompassId, GpsReport, MagSample, PositionSample, TruthSample,
+};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HeartbeatInfo {

@@ -8,7 +8,7 @@ use world_magnetic_model::uom::si::length::meter;
 use world_magnetic_model::uom::si::magnetic_flux_density::nanotesla;
 use world_magnetic_model::GeomagneticField;
 
-use crate::angle;
+use crate::estimator::angle;
 
 /// Levels a body-frame (FRD) field with roll and pitch (ZYX Euler angles):
 /// returns the horizontal components (north-ish Xh, east-ish Yh) and the

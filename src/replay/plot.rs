@@ -6,7 +6,7 @@ use std::path::Path;
 
 use plotters::prelude::*;
 
-use crate::angle;
+use crate::estimator::angle;
 
 /// One magnetometer sample, degrees.
 #[derive(Debug, Clone, Copy)]

@@ -44,9 +44,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::compensator::field::Calibration;
-use crate::config_error::{check_range, ConfigError};
-use crate::heading;
+use crate::estimator::compensator::field::Calibration;
+use crate::estimator::config_check::{check_range, ConfigError};
+use crate::estimator::heading;
 
 const KEY: &str = "anomaly";
 
@@ -317,7 +317,7 @@ impl AnomalyDetector {
 
     fn judge(&mut self, t_s: f64, d: &Departure, learn: bool) {
         let armed = self.armed();
-        let sector = crate::angle::sector(d.heading_rad, SECTORS);
+        let sector = crate::estimator::angle::sector(d.heading_rad, SECTORS);
         let per_sector = u64::from(self.cfg.min_samples).div_ceil(SECTORS as u64);
         let band = match self.sectors.get(sector) {
             Some(b) if b.magnitude.n >= per_sector => *b,
@@ -374,7 +374,7 @@ impl AnomalyDetector {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rng::SplitMix64;
+    use crate::estimator::rng::SplitMix64;
 
     const NED: [f64; 3] = [240.0, 50.0, -520.0];
 

@@ -11,19 +11,19 @@ use std::collections::VecDeque;
 use mavlink::dialects::ardupilotmega::{MavMessage, VISION_POSITION_ESTIMATE_DATA};
 use mavlink::MavHeader;
 
-use crate::ageing::Ageing;
-use crate::align::{Attitude, AttitudeHistory, Lookup};
-use crate::angle;
-use crate::anomaly::{self, AnomalyDetector, Verdict};
-use crate::compensator::{self, CompInput, Compensator, Estimate};
 use crate::config::{Config, SendPolicy};
-use crate::gps::{GpsFail, GpsHealth, GpsState};
-use crate::heading::{self, EarthField};
-use crate::propagation::{Check, YawPropagation};
-use crate::readiness::{NotReady, Readiness};
-use crate::state::{BridgeState, StateError, FORMAT_VERSION};
-use crate::telemetry::{self, BootClock, CompassId, MagSample, Telemetry};
-use crate::wavelet::WaveletDenoiser;
+use crate::core::state::{BridgeState, StateError, FORMAT_VERSION};
+use crate::core::telemetry::{self, BootClock, CompassId, MagSample, Telemetry};
+use crate::estimator::ageing::Ageing;
+use crate::estimator::align::{Attitude, AttitudeHistory, Lookup};
+use crate::estimator::angle;
+use crate::estimator::anomaly::{self, AnomalyDetector, Verdict};
+use crate::estimator::compensator::{self, CompInput, Compensator, Estimate};
+use crate::estimator::gps::{GpsFail, GpsHealth, GpsState};
+use crate::estimator::heading::{self, EarthField};
+use crate::estimator::propagation::{Check, YawPropagation};
+use crate::estimator::readiness::{NotReady, Readiness};
+use crate::estimator::wavelet::WaveletDenoiser;
 
 /// A message for the autopilot.
 #[derive(Debug, Clone, PartialEq)]
@@ -167,7 +167,7 @@ pub struct Counters {
 /// the equal-variance one: the rate is learned ten times slower than the
 /// offset, so that heading-dependent residuals met while turning are not
 /// taken for drift. The output `ψ_att + o` (ψ_att: the propagated yaw, see
-/// [`crate::propagation`]) is continuous between magnetometer samples,
+/// [`crate::estimator::propagation`]) is continuous between magnetometer samples,
 /// averages their noise and heading-dependent residuals over τ, and
 /// follows a constant drift without lag.
 ///
@@ -1313,7 +1313,7 @@ mod tests {
     /// at 1 Hz. The output is asked for at 10 Hz.
     fn fused_run(tau_s: f64, seconds: f64) -> (f64, f64) {
         let mut f = HeadingFusion::new(tau_s);
-        let mut rng = crate::rng::SplitMix64::new(3);
+        let mut rng = crate::estimator::rng::SplitMix64::new(3);
         let (mut max_step_err, mut last_err) = (0.0f64, 0.0);
         let mut prev: Option<(f64, f64)> = None;
         for k in 0..(seconds * 10.0) as usize {
@@ -1362,7 +1362,7 @@ mod tests {
     #[test]
     fn fused_variance_shrinks_by_what_training_showed_and_grows_when_stale() {
         let mut f = HeadingFusion::new(5.0);
-        let mut rng = crate::rng::SplitMix64::new(4);
+        let mut rng = crate::estimator::rng::SplitMix64::new(4);
         let var = 1f64.to_radians().powi(2);
         for k in 0..3000 {
             let t = k as f64 * 0.1;

@@ -51,9 +51,9 @@ use serde::{Deserialize, Serialize};
 
 use super::wls::{Wls, N};
 use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome};
-use crate::angle;
-use crate::config_error::{ConfigError, Section};
-use crate::heading;
+use crate::estimator::angle;
+use crate::estimator::config_check::{ConfigError, Section};
+use crate::estimator::heading;
 
 const KEY: &str = "compensator.field";
 
@@ -434,7 +434,7 @@ impl Compensator for FieldModel {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rng::SplitMix64;
+    use crate::estimator::rng::SplitMix64;
 
     fn deg(d: f64) -> f64 {
         d.to_radians()

@@ -6,16 +6,17 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::compensator::deviation::DeviationConfig;
-use crate::compensator::field::FieldConfig;
-use crate::compensator::hybrid::HybridConfig;
-use crate::compensator::paper::PaperConfig;
-use crate::compensator::residual::ResidualConfig;
-pub use crate::config_error::{check_range, ConfigError};
-use crate::wavelet::WaveletDenoiser;
+mod error;
+
+pub use crate::estimator::compensator::{CompensatorConfig, ModelKind};
+pub use crate::estimator::config_check::{check_range, ConfigError, Section};
+pub use crate::estimator::gps::GpsConfig;
+pub use crate::estimator::readiness::ReadinessConfig;
+use crate::estimator::wavelet::WaveletDenoiser;
+pub use error::ConfigLoadError;
 
 /// The configuration shipped with the binary.
-pub const DEFAULT_TOML: &str = include_str!("../config/default.toml");
+pub const DEFAULT_TOML: &str = include_str!("../../config/default.toml");
 
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -28,7 +29,7 @@ pub struct Config {
     pub output: OutputConfig,
     pub link: LinkConfig,
     pub state: StateConfig,
-    pub anomaly: crate::anomaly::AnomalyConfig,
+    pub anomaly: crate::estimator::anomaly::AnomalyConfig,
 }
 
 /// Which magnetometer the bridge reads.
@@ -77,118 +78,6 @@ impl Default for InputConfig {
 pub struct HeadingConfig {
     /// A fixed declination (degrees, east positive) that overrides the World Magnetic Model.
     pub declination_deg: Option<f64>,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct GpsConfig {
-    /// Seconds of passing reports before GPS counts as healthy (EKF3: 10 s).
-    pub healthy_after_s: f64,
-    /// Seconds of message time without GPS_RAW_INT before GPS counts as lost.
-    pub timeout_s: f64,
-    pub min_fix_type: u8,
-    pub min_satellites: u8,
-    pub max_hdop: f64,
-    pub max_h_acc_m: f64,
-    pub max_vel_acc_m_s: f64,
-}
-
-impl Default for GpsConfig {
-    fn default() -> Self {
-        GpsConfig {
-            healthy_after_s: 10.0,
-            timeout_s: 1.5,
-            min_fix_type: 3,
-            min_satellites: 6,
-            max_hdop: 2.5,
-            max_h_acc_m: 5.0,
-            max_vel_acc_m_s: 1.0,
-        }
-    }
-}
-
-/// The compensator models a config can choose.
-#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum ModelKind {
-    /// The raw heading, uncompensated (a baseline).
-    Raw,
-    /// The paper's network: heading in, heading out, trained by a global EKF.
-    Paper,
-    /// The classical five-term deviation curve, fitted by recursive least squares.
-    Deviation5,
-    /// Online 3-D field calibration (hard, soft iron, current) against the
-    /// WMM field: the default, best in `magbridge evaluate` over the bundled
-    /// and the shared logs (README, Accuracy).
-    #[default]
-    Field,
-    /// The field calibration, then a heading-residual model on what it leaves.
-    Hybrid,
-    /// A wrap-safe network correcting the raw heading from its harmonics, tilt,
-    /// the field's departure from the WMM and the current (decoupled EKF).
-    Residual,
-}
-
-impl ModelKind {
-    /// Every model, for listings and `evaluate`'s default.
-    pub const ALL: &'static [ModelKind] = &[
-        ModelKind::Raw,
-        ModelKind::Paper,
-        ModelKind::Deviation5,
-        ModelKind::Field,
-        ModelKind::Hybrid,
-        ModelKind::Residual,
-    ];
-
-    /// The name used in config files and reports.
-    pub fn name(self) -> &'static str {
-        match self {
-            ModelKind::Raw => "raw",
-            ModelKind::Paper => "paper",
-            ModelKind::Deviation5 => "deviation5",
-            ModelKind::Field => "field",
-            ModelKind::Hybrid => "hybrid",
-            ModelKind::Residual => "residual",
-        }
-    }
-}
-
-#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct CompensatorConfig {
-    pub model: ModelKind,
-    pub paper: PaperConfig,
-    pub deviation5: DeviationConfig,
-    pub field: FieldConfig,
-    pub hybrid: HybridConfig,
-    pub residual: ResidualConfig,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct ReadinessConfig {
-    /// Training samples needed before output.
-    pub min_samples: u32,
-    /// Of the twelve 30° heading sectors, how many must have been trained.
-    pub min_sectors: u8,
-    /// Samples a sector needs to count as seen.
-    pub samples_per_sector: u32,
-    /// RMS of the recent pre-update innovations must be below this.
-    pub max_innovation_rms_deg: f64,
-    /// How many recent innovations the RMS is taken over.
-    pub window: u32,
-}
-
-impl Default for ReadinessConfig {
-    fn default() -> Self {
-        ReadinessConfig {
-            min_samples: 150,
-            min_sectors: 8,
-            samples_per_sector: 3,
-            max_innovation_rms_deg: 5.0,
-            window: 100,
-        }
-    }
 }
 
 /// When heading is sent.
@@ -321,20 +210,6 @@ impl Default for StateConfig {
     }
 }
 
-/// A config file that could not be used.
-#[derive(Debug, thiserror::Error)]
-pub enum ConfigLoadError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("{path}: {message}")]
-    Parse { path: PathBuf, message: String },
-    #[error("{path}: {source}")]
-    Value { path: PathBuf, source: ConfigError },
-}
-
 impl Config {
     /// The embedded defaults.
     pub fn embedded() -> Config {
@@ -392,36 +267,14 @@ impl Config {
         if let Some(d) = self.heading.declination_deg {
             check_range("heading.declination_deg", d, -180.0, 180.0)?;
         }
-        let g = &self.gps;
-        check_range("gps.healthy_after_s", g.healthy_after_s, 0.0, 600.0)?;
-        check_range("gps.timeout_s", g.timeout_s, 0.1, 60.0)?;
-        check_range("gps.min_fix_type", g.min_fix_type as f64, 2.0, 6.0)?;
-        check_range("gps.min_satellites", g.min_satellites as f64, 0.0, 64.0)?;
-        check_range("gps.max_hdop", g.max_hdop, 0.5, 100.0)?;
-        check_range("gps.max_h_acc_m", g.max_h_acc_m, 0.01, 1000.0)?;
-        check_range("gps.max_vel_acc_m_s", g.max_vel_acc_m_s, 0.01, 100.0)?;
+        self.gps.validate()?;
         self.compensator.paper.validate()?;
         self.compensator.deviation5.validate()?;
         self.compensator.field.validate()?;
         self.compensator.hybrid.validate()?;
         self.compensator.residual.validate()?;
         self.anomaly.validate()?;
-        let r = &self.readiness;
-        check_range("readiness.min_samples", r.min_samples as f64, 1.0, 1e7)?;
-        check_range("readiness.min_sectors", r.min_sectors as f64, 0.0, 12.0)?;
-        check_range(
-            "readiness.samples_per_sector",
-            r.samples_per_sector as f64,
-            1.0,
-            1e6,
-        )?;
-        check_range(
-            "readiness.max_innovation_rms_deg",
-            r.max_innovation_rms_deg,
-            0.01,
-            90.0,
-        )?;
-        check_range("readiness.window", r.window as f64, 1.0, 100_000.0)?;
+        self.readiness.validate()?;
         let o = &self.output;
         check_range("output.rate_hz", o.rate_hz, 1.0, 50.0)?;
         check_range("output.component_id", o.component_id as f64, 1.0, 255.0)?;
@@ -555,7 +408,10 @@ mod tests {
             let text = format!("[compensator]\nmodel = \"{name}\"\n");
             let cfg = Config::from_toml_str(&text, Path::new("c.toml")).unwrap();
             assert_eq!(cfg.compensator.model, kind);
-            assert_eq!(crate::compensator::build(&cfg.compensator).name(), name);
+            assert_eq!(
+                crate::estimator::compensator::build(&cfg.compensator).name(),
+                name
+            );
         }
         let e = Config::from_toml_str("[compensator.field]\nforgetting = 2\n", Path::new("c.toml"))
             .unwrap_err()

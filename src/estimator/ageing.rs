@@ -16,8 +16,8 @@
 
 use std::collections::VecDeque;
 
-use crate::angle;
-use crate::compensator::{CompInput, Compensator};
+use crate::estimator::angle;
+use crate::estimator::compensator::{CompInput, Compensator};
 
 /// Seconds between frozen copies.
 const PERIOD_S: f64 = 60.0;
@@ -99,7 +99,7 @@ impl Ageing {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::compensator::{Estimate, ModelState, TrainOutcome};
+    use crate::estimator::compensator::{Estimate, ModelState, TrainOutcome};
 
     /// A model that has learned one offset: heading = raw + offset, trained
     /// to the last reference at once.
@@ -150,7 +150,7 @@ mod tests {
     fn measured(walk: f64) -> f64 {
         let mut model = Offset(0.0);
         let mut a = Ageing::default();
-        let mut rng = crate::rng::SplitMix64::new(3);
+        let mut rng = crate::estimator::rng::SplitMix64::new(3);
         let mut offset = 0.0;
         for k in 0..60_000 {
             let t = k as f64 * 0.1;

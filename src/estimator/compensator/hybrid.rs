@@ -29,9 +29,9 @@ use serde::{Deserialize, Serialize};
 
 use super::field::{Calibration, FieldModel};
 use super::{CompInput, Compensator, Estimate, ModelState, RestoreError, TrainOutcome};
-use crate::angle;
-use crate::config::{CompensatorConfig, ModelKind};
-use crate::config_error::ConfigError;
+use super::{CompensatorConfig, ModelKind};
+use crate::estimator::angle;
+use crate::estimator::config_check::ConfigError;
 
 const KEY: &str = "compensator.hybrid";
 
@@ -77,7 +77,7 @@ impl HybridConfig {
     /// # Errors
     /// The first bad value, with its full key and what would be accepted.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        crate::config_error::check_range(
+        crate::estimator::config_check::check_range(
             &format!("{KEY}.sigma_floor_deg"),
             self.sigma_floor_deg,
             1e-4,
@@ -232,8 +232,8 @@ pub struct HybridState {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::heading;
-    use crate::rng::SplitMix64;
+    use crate::estimator::heading;
+    use crate::estimator::rng::SplitMix64;
 
     const NED: [f64; 3] = [240.0, 50.0, -520.0];
     const HARD: [f64; 3] = [80.0, -60.0, 40.0];
@@ -265,7 +265,7 @@ mod tests {
             // The link layer alone: with the default 6 hidden neurons this
             // 400 s run ends at 0.79° (field 0.76°): at the default random
             // walk the hidden layer learns slower than the field fit moves.
-            residual: crate::compensator::residual::ResidualConfig {
+            residual: crate::estimator::compensator::residual::ResidualConfig {
                 hidden: 0,
                 ..Default::default()
             },

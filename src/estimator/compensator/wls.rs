@@ -272,7 +272,7 @@ impl Wls {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rng::SplitMix64;
+    use crate::estimator::rng::SplitMix64;
 
     #[test]
     fn recovers_a_linear_model_and_keeps_unexcited_directions_at_the_prior() {

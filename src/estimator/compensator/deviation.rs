@@ -24,8 +24,8 @@ use serde::{Deserialize, Serialize};
 
 use super::wls::{Wls, N};
 use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome};
-use crate::angle;
-use crate::config_error::{ConfigError, Section};
+use crate::estimator::angle;
+use crate::estimator::config_check::{ConfigError, Section};
 
 const KEY: &str = "compensator.deviation5";
 
@@ -237,7 +237,7 @@ impl Compensator for DeviationCurve {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rng::SplitMix64;
+    use crate::estimator::rng::SplitMix64;
 
     fn deg(d: f64) -> f64 {
         d.to_radians()

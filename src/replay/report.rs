@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 
 use serde::Serialize;
 
-use crate::bridge::Counters;
+use crate::core::bridge::Counters;
 use crate::tlog::TlogStats;
 
 /// Running statistics of heading errors, kept in radians, reported in degrees.

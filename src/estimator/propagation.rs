@@ -21,7 +21,7 @@
 //! a reset, which is checked too), so the fusion's offset to it is learned
 //! as before.
 
-use crate::angle;
+use crate::estimator::angle;
 
 /// Increments over longer gaps carry ATTITUDE's yaw as it is: the rate may
 /// have changed in between, nothing bounds the gyro's error.

@@ -18,10 +18,10 @@ use mavlink::{MavHeader, MavlinkVersion};
 use tokio::net::UdpSocket;
 use tokio::time::Instant;
 
-use crate::angle;
-use crate::heading;
+use crate::estimator::angle;
+use crate::estimator::heading;
 use crate::live::signing::LinkSigning;
-use crate::report::ErrorStats;
+use crate::replay::report::ErrorStats;
 use crate::tlog::{Frame, TlogDecoder};
 
 /// How the stand-in behaves.
@@ -656,7 +656,7 @@ fn packet_len(b: &[u8]) -> Option<usize> {
 /// Bytes no autopilot would send: random, sprinkled with start markers, and a
 /// well-framed v2 packet of a message id no dialect has.
 fn garbage(seed: u64) -> Vec<u8> {
-    let mut rng = crate::rng::SplitMix64::new(seed);
+    let mut rng = crate::estimator::rng::SplitMix64::new(seed);
     let mut b: Vec<u8> = (0..64).map(|_| (rng.next_u64() & 0xFF) as u8).collect();
     b[5] = crate::tlog::STX_V2;
     b[30] = crate::tlog::STX_V1;

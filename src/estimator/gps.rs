@@ -3,8 +3,55 @@
 //! Healthy needs `healthy_after_s` of passing reports; the first failing report,
 //! a forced outage, or `timeout_s` without a report makes it lost at once.
 
-use crate::config::GpsConfig;
-use crate::telemetry::GpsReport;
+use serde::{Deserialize, Serialize};
+
+use crate::estimator::config_check::{check_range, ConfigError};
+use crate::estimator::samples::GpsReport;
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct GpsConfig {
+    /// Seconds of passing reports before GPS counts as healthy (EKF3: 10 s).
+    pub healthy_after_s: f64,
+    /// Seconds of message time without GPS_RAW_INT before GPS counts as lost.
+    pub timeout_s: f64,
+    pub min_fix_type: u8,
+    pub min_satellites: u8,
+    pub max_hdop: f64,
+    pub max_h_acc_m: f64,
+    pub max_vel_acc_m_s: f64,
+}
+
+impl Default for GpsConfig {
+    fn default() -> Self {
+        GpsConfig {
+            healthy_after_s: 10.0,
+            timeout_s: 1.5,
+            min_fix_type: 3,
+            min_satellites: 6,
+            max_hdop: 2.5,
+            max_h_acc_m: 5.0,
+            max_vel_acc_m_s: 1.0,
+        }
+    }
+}
+
+impl GpsConfig {
+    /// Checks every value against its accepted range.
+    ///
+    /// # Errors
+    /// The first value out of range.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        check_range("gps.healthy_after_s", self.healthy_after_s, 0.0, 600.0)?;
+        check_range("gps.timeout_s", self.timeout_s, 0.1, 60.0)?;
+        check_range("gps.min_fix_type", self.min_fix_type as f64, 2.0, 6.0)?;
+        check_range("gps.min_satellites", self.min_satellites as f64, 0.0, 64.0)?;
+        check_range("gps.max_hdop", self.max_hdop, 0.5, 100.0)?;
+        check_range("gps.max_h_acc_m", self.max_h_acc_m, 0.01, 1000.0)?;
+        check_range("gps.max_vel_acc_m_s", self.max_vel_acc_m_s, 0.01, 100.0)?;
+        Ok(())
+    }
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -1,7 +1,7 @@
 //! The raw heading, uncompensated: the baseline every model must beat.
 
 use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome};
-use crate::angle;
+use crate::estimator::angle;
 
 /// Passes the raw heading through; its variance is the running mean square of
 /// the errors it made against the reference.

@@ -4,6 +4,10 @@
 //! what would have been sent, and evaluates (truth is SIMSTATE where the log
 //! has it, else ATTITUDE yaw).
 
+pub mod evaluate;
+pub mod plot;
+pub mod report;
+
 use std::collections::{BTreeMap, VecDeque};
 use std::fs::File;
 use std::io::{self, BufWriter, IsTerminal, Read, Write};
@@ -11,12 +15,14 @@ use std::path::{Path, PathBuf};
 
 use mavlink::{MavlinkVersion, Message};
 
-use crate::angle;
-use crate::bridge::{Bridge, Event, Observer, Outgoing};
 use crate::config::Config;
-use crate::gps::GpsState;
-use crate::plot::{PlotData, PlotPoint};
-use crate::report::{ErrorStats, HeadingErrors, OutageReport, Report, SentErrors, TrainOutage};
+use crate::core::bridge::{Bridge, Event, Observer, Outgoing};
+use crate::estimator::angle;
+use crate::estimator::gps::GpsState;
+use crate::replay::plot::{PlotData, PlotPoint};
+use crate::replay::report::{
+    ErrorStats, HeadingErrors, OutageReport, Report, SentErrors, TrainOutage,
+};
 use crate::tlog::{TlogReader, TlogWriter};
 
 /// SIMSTATE's message id (ArduPilot dialect).

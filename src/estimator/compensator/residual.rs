@@ -71,10 +71,10 @@
 use serde::{Deserialize, Serialize};
 
 use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome};
-use crate::angle;
-use crate::config_error::{ConfigError, Section};
-use crate::heading;
-use crate::rng::SplitMix64;
+use crate::estimator::angle;
+use crate::estimator::config_check::{ConfigError, Section};
+use crate::estimator::heading;
+use crate::estimator::rng::SplitMix64;
 
 const KEY: &str = "compensator.residual";
 
@@ -542,7 +542,7 @@ impl Compensator for ResidualNet {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::compensator::deviation::{DeviationConfig, DeviationCurve};
+    use crate::estimator::compensator::deviation::{DeviationConfig, DeviationCurve};
 
     fn deg(d: f64) -> f64 {
         d.to_radians()

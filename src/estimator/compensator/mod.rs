@@ -12,6 +12,71 @@ pub mod raw;
 pub mod residual;
 pub mod wls;
 
+use serde::{Deserialize, Serialize};
+
+use deviation::DeviationConfig;
+use field::FieldConfig;
+use hybrid::HybridConfig;
+use paper::PaperConfig;
+use residual::ResidualConfig;
+
+/// The compensator models a config can choose.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelKind {
+    /// The raw heading, uncompensated (a baseline).
+    Raw,
+    /// The paper's network: heading in, heading out, trained by a global EKF.
+    Paper,
+    /// The classical five-term deviation curve, fitted by recursive least squares.
+    Deviation5,
+    /// Online 3-D field calibration (hard, soft iron, current) against the
+    /// WMM field: the default, best in `magbridge evaluate` over the bundled
+    /// and the shared logs (README, Accuracy).
+    #[default]
+    Field,
+    /// The field calibration, then a heading-residual model on what it leaves.
+    Hybrid,
+    /// A wrap-safe network correcting the raw heading from its harmonics, tilt,
+    /// the field's departure from the WMM and the current (decoupled EKF).
+    Residual,
+}
+
+impl ModelKind {
+    /// Every model, for listings and `evaluate`'s default.
+    pub const ALL: &'static [ModelKind] = &[
+        ModelKind::Raw,
+        ModelKind::Paper,
+        ModelKind::Deviation5,
+        ModelKind::Field,
+        ModelKind::Hybrid,
+        ModelKind::Residual,
+    ];
+
+    /// The name used in config files and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelKind::Raw => "raw",
+            ModelKind::Paper => "paper",
+            ModelKind::Deviation5 => "deviation5",
+            ModelKind::Field => "field",
+            ModelKind::Hybrid => "hybrid",
+            ModelKind::Residual => "residual",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CompensatorConfig {
+    pub model: ModelKind,
+    pub paper: PaperConfig,
+    pub deviation5: DeviationConfig,
+    pub field: FieldConfig,
+    pub hybrid: HybridConfig,
+    pub residual: ResidualConfig,
+}
+
 /// One magnetometer sample, tilt-compensated and with its context, as a
 /// compensator sees it. Angles in radians, NED / body FRD.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -124,10 +189,9 @@ impl ModelState {
 /// # Errors
 /// The saved model is another kind, or was built with other settings.
 pub fn restore(
-    cfg: &crate::config::CompensatorConfig,
+    cfg: &CompensatorConfig,
     saved: ModelState,
 ) -> Result<Box<dyn Compensator>, RestoreError> {
-    use crate::config::ModelKind;
     match (cfg.model, saved) {
         (ModelKind::Raw, ModelState::Raw(m)) if m.is_valid() => Ok(Box::new(m)),
         (ModelKind::Raw, ModelState::Raw(_)) => Err(RestoreError::Invalid("raw")),
@@ -161,7 +225,7 @@ pub fn restore(
         }
         (kind, saved) => Err(RestoreError::OtherModel {
             saved: saved.name(),
-            configured: build(&crate::config::CompensatorConfig {
+            configured: build(&CompensatorConfig {
                 model: kind,
                 ..cfg.clone()
             })
@@ -171,23 +235,20 @@ pub fn restore(
 }
 
 /// The model the configuration chooses, untrained.
-pub fn build(cfg: &crate::config::CompensatorConfig) -> Box<dyn Compensator> {
+pub fn build(cfg: &CompensatorConfig) -> Box<dyn Compensator> {
     match cfg.model {
-        crate::config::ModelKind::Raw => Box::new(raw::RawModel::default()),
-        crate::config::ModelKind::Paper => Box::new(paper::PaperNet::new(&cfg.paper)),
-        crate::config::ModelKind::Deviation5 => {
-            Box::new(deviation::DeviationCurve::new(&cfg.deviation5))
-        }
-        crate::config::ModelKind::Field => Box::new(field::FieldModel::new(&cfg.field)),
-        crate::config::ModelKind::Hybrid => Box::new(hybrid::Hybrid::new(cfg)),
-        crate::config::ModelKind::Residual => Box::new(residual::ResidualNet::new(&cfg.residual)),
+        ModelKind::Raw => Box::new(raw::RawModel::default()),
+        ModelKind::Paper => Box::new(paper::PaperNet::new(&cfg.paper)),
+        ModelKind::Deviation5 => Box::new(deviation::DeviationCurve::new(&cfg.deviation5)),
+        ModelKind::Field => Box::new(field::FieldModel::new(&cfg.field)),
+        ModelKind::Hybrid => Box::new(hybrid::Hybrid::new(cfg)),
+        ModelKind::Residual => Box::new(residual::ResidualNet::new(&cfg.residual)),
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::{CompensatorConfig, ModelKind};
 
     fn trained(model: ModelKind) -> (CompensatorConfig, Box<dyn Compensator>, CompInput) {
         let cfg = CompensatorConfig {
@@ -207,11 +268,12 @@ mod tests {
             earth_field_ned_mgauss: Some(ned),
         };
         for k in 0..2000 {
-            let yaw = crate::angle::wrap_pi(k as f64 * 0.01);
+            let yaw = crate::estimator::angle::wrap_pi(k as f64 * 0.01);
             x.t_s = k as f64 * 0.1;
-            x.field_body_mgauss = crate::heading::ned_to_body(ned, x.roll_rad, x.pitch_rad, yaw);
+            x.field_body_mgauss =
+                crate::estimator::heading::ned_to_body(ned, x.roll_rad, x.pitch_rad, yaw);
             x.field_body_mgauss[0] += 40.0;
-            x.raw_heading_rad = crate::angle::wrap_pi(yaw + 0.1 * yaw.sin());
+            x.raw_heading_rad = crate::estimator::angle::wrap_pi(yaw + 0.1 * yaw.sin());
             c.train(&x, yaw);
         }
         (cfg, c, x)

@@ -36,7 +36,7 @@
 //! passes through undamped: 1.3 times the raw noise, whatever the signal.)
 //! The symmetric extension costs a transform of twice the window.
 
-use crate::config_error::ConfigError;
+use crate::estimator::config_check::ConfigError;
 
 /// Daubechies scaling filter with 4 vanishing moments ("db4", 8 taps),
 /// normalised to Σh = √2: the 16-digit values of Daubechies, *Ten Lectures
@@ -361,7 +361,7 @@ fn reconstruct_one(coeffs: &[f64], i: usize) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rng::SplitMix64;
+    use crate::estimator::rng::SplitMix64;
     use std::f64::consts::TAU;
 
     #[test]

@@ -1,81 +1,20 @@
-//! The saved state: everything the bridge learned and everything it needs to
-//! produce a heading without GPS, as one JSON file in `state.dir`.
+//! The files the live bridge keeps: the saved state in `state.dir`, and the
+//! one atomic writer every file goes through (the status file too).
 //!
-//! [`BridgeState`] is the snapshot ([`crate::bridge::Bridge::snapshot`] makes
-//! one, [`crate::bridge::Bridge::restore`] takes one back). [`StateStore`]
-//! keeps it on disk: saved atomically (a temporary file in the same
-//! directory, fsync, rename, fsync of the directory), so a crash at any
-//! moment leaves the old file or the new one; a file that is corrupt or of
-//! another format version is renamed aside, kept, and the bridge starts fresh.
+//! A save is atomic (a temporary file in the same directory, fsync, rename,
+//! fsync of the directory), so a crash at any moment leaves the old file or
+//! the new one; a state file that is corrupt or of another format version is
+//! renamed aside, kept, and the bridge starts fresh.
 
 use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use serde::{Deserialize, Serialize};
+use crate::core::state::{parse, BridgeState, StateError};
 
-use crate::compensator::ModelState;
-use crate::heading::EarthField;
-use crate::readiness::Readiness;
-use crate::telemetry::CompassId;
-
-/// The format version written; a file with another is set aside.
-pub const FORMAT_VERSION: u32 = 1;
 /// The file's name inside `state.dir`.
 pub const STATE_FILE: &str = "state.json";
-
-/// One snapshot of what the bridge learned.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct BridgeState {
-    pub version: u32,
-    /// When it was taken, UNIX seconds of the last message (for a person).
-    pub saved_unix_s: f64,
-    /// The autopilot the model was trained on: another one starts fresh.
-    pub system_id: Option<u8>,
-    /// The compass the model was trained on: another one starts fresh.
-    pub compass: Option<CompassId>,
-    /// The model: weights, covariance, normalisation, buffers, its own counters.
-    pub model: ModelState,
-    pub readiness: Readiness,
-    /// The last GPS position (lat °, lon °, alt m): the magnetic model's place
-    /// when the bridge starts without GPS.
-    pub position: Option<(f64, f64, f64)>,
-    /// The World Magnetic Model's field there (declination), with the place
-    /// and UNIX time it was computed for.
-    pub earth: Option<(EarthField, f64, f64, f64)>,
-    /// The VISION_POSITION_ESTIMATE reset counter, so it never repeats.
-    pub reset_counter: u8,
-}
-
-/// Why a saved state could not be read, written or used.
-#[derive(Debug, thiserror::Error)]
-pub enum StateError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("{path}: corrupt: {message}")]
-    Corrupt { path: PathBuf, message: String },
-    #[error("{path}: format version {found}, this build reads {FORMAT_VERSION}")]
-    Version { path: PathBuf, found: u32 },
-    #[error("state does not fit the configuration: {0}")]
-    Incompatible(#[from] crate::compensator::RestoreError),
-    #[error("state of format version {0}, this build reads {FORMAT_VERSION}")]
-    WrongVersion(u32),
-}
-
-impl StateError {
-    /// The suffix a file set aside for this reason gets.
-    fn aside_tag(&self) -> &'static str {
-        match self {
-            StateError::Corrupt { .. } => "corrupt",
-            _ => "incompatible",
-        }
-    }
-}
 
 /// Writes the bytes of a file; behind a trait so a test can make it fail
 /// half-way, or fail like a full or read-only disk.
@@ -123,32 +62,6 @@ pub fn write_atomic(path: &Path, bytes: &[u8], writer: &dyn FileWriter) -> std::
         File::open(dir)?.sync_all()?;
     }
     Ok(())
-}
-
-/// Only the version, read first so that a file of another version is told
-/// apart from a corrupt one.
-#[derive(Deserialize)]
-struct VersionOnly {
-    version: u32,
-}
-
-/// Parses a state file's text.
-///
-/// # Errors
-/// Not JSON of a [`BridgeState`] (`Corrupt`), or another format version.
-pub fn parse(path: &Path, text: &str) -> Result<BridgeState, StateError> {
-    let corrupt = |e: serde_json::Error| StateError::Corrupt {
-        path: path.to_owned(),
-        message: e.to_string(),
-    };
-    let v: VersionOnly = serde_json::from_str(text).map_err(corrupt)?;
-    if v.version != FORMAT_VERSION {
-        return Err(StateError::Version {
-            path: path.to_owned(),
-            found: v.version,
-        });
-    }
-    serde_json::from_str(text).map_err(corrupt)
 }
 
 /// The state file in a directory.
@@ -292,8 +205,11 @@ impl StateStore {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::compensator::raw::RawModel;
-    use crate::config::ReadinessConfig;
+    use crate::core::state::FORMAT_VERSION;
+    use crate::estimator::compensator::raw::RawModel;
+    use crate::estimator::compensator::ModelState;
+    use crate::estimator::readiness::{Readiness, ReadinessConfig};
+    use crate::estimator::samples::CompassId;
 
     fn state() -> BridgeState {
         BridgeState {

@@ -1,0 +1,18 @@
+//! The estimator: everything pure that turns typed samples into a heading and
+//! its variance. It knows nothing of MAVLink, tokio or files (a test in
+//! `tests/it/architecture.rs` holds it to that), so replay, the live bridge
+//! and the tests all run the same numbers.
+
+pub mod ageing;
+pub mod align;
+pub mod angle;
+pub mod anomaly;
+pub mod compensator;
+pub mod config_check;
+pub mod gps;
+pub mod heading;
+pub mod propagation;
+pub mod readiness;
+pub mod rng;
+pub mod samples;
+pub mod wavelet;
