@@ -8,10 +8,11 @@
 
 use std::collections::VecDeque;
 
-use mavlink::dialects::ardupilotmega::{MavMessage, VISION_POSITION_ESTIMATE_DATA};
+use mavlink::dialects::ardupilotmega::MavMessage;
 use mavlink::MavHeader;
 
 use crate::config::{Config, SendPolicy};
+use crate::core::output::vision_position_estimate;
 use crate::core::state::{BridgeState, StateError, FORMAT_VERSION};
 use crate::core::telemetry::{self, BootClock, CompassId, MagSample, Telemetry};
 use crate::estimator::ageing::Ageing;
@@ -19,10 +20,12 @@ use crate::estimator::align::{Attitude, AttitudeHistory, Lookup};
 use crate::estimator::angle;
 use crate::estimator::anomaly::{self, AnomalyDetector, Verdict};
 use crate::estimator::compensator::{self, CompInput, Compensator, Estimate};
+use crate::estimator::fusion::HeadingFusion;
 use crate::estimator::gps::{GpsFail, GpsHealth, GpsState};
 use crate::estimator::heading::{self, EarthField};
 use crate::estimator::propagation::{Check, YawPropagation};
 use crate::estimator::readiness::{NotReady, Readiness};
+use crate::estimator::reference_guard::{PositionGuard, PositionSource, ReferenceGuard};
 use crate::estimator::wavelet::WaveletDenoiser;
 
 /// A message for the autopilot.
@@ -153,324 +156,11 @@ pub struct Counters {
     pub training_skipped_gps_jump: u64,
 }
 
-/// Carries a heading between magnetometer samples with the autopilot's yaw.
-///
-/// The autopilot's ATTITUDE.yaw is right over seconds (gyro-integrated) but
-/// drifts without GPS; the compensated magnetometer heading does not drift
-/// but is noisy and has heading-dependent residuals. The filter tracks their
-/// difference, the offset `o = ψ_mag − ψ_att`, and its rate (the autopilot's
-/// yaw drift) with a critically damped alpha-beta filter of time constant
-/// `tau_s`: the offset is the mean of the samples' `z` weighted by their
-/// inverse variance and by `e^(−age/τ)` (α = w / Σw; for samples of equal
-/// variance α = 1 − e^(−dt/τ)), so that an anomalous sample, or one of a
-/// model still learning, counts for less; β = α²/(2 − α) / 10, α at most
-/// the equal-variance one: the rate is learned ten times slower than the
-/// offset, so that heading-dependent residuals met while turning are not
-/// taken for drift. The output `ψ_att + o` (ψ_att: the propagated yaw, see
-/// [`crate::estimator::propagation`]) is continuous between magnetometer samples,
-/// averages their noise and heading-dependent residuals over τ, and
-/// follows a constant drift without lag.
-///
-/// Variance: the model's own per-sample variance, scaled by how much the
-/// fusion lowers the error. While training, the offset is the fused output's
-/// error against the reference and `z` the per-sample one; their mean
-/// squares over the last `VARIANCE_WINDOW_S` give the ratio (scored once the
-/// model is ready). Since the last training sample the variance grows at the
-/// rate [`Ageing`] measured on frozen copies of the model, and at least by
-/// `STALE_SIGMA_RAD_PER_S` per second (iron drifts, the model does not know
-/// it).
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
-struct HeadingFusion {
-    tau_s: f64,
-    offset_rad: Option<f64>,
-    /// d(offset)/dt, rad/s: minus the autopilot's yaw drift.
-    rate_rad_s: f64,
-    last_t_s: f64,
-    variance_rad2: f64,
-    /// Mean squares over training of the fused error and the per-sample one, rad².
-    fused_ms_rad2: f64,
-    sample_ms_rad2: f64,
-    /// Training samples scored into the means.
-    scored: u32,
-    /// Σ of the fused samples' inverse variances, each decayed over τ.
-    weight_sum: f64,
-    /// Growth of the error variance with time since the last training
-    /// sample, rad²/s, as [`Ageing`] measured it.
-    growth_rad2_s: Option<f64>,
-    last_trained_t_s: Option<f64>,
-    extra_variance_rad2: f64,
-}
-
-/// Memory of the fused/per-sample variance ratio, seconds.
-const VARIANCE_WINDOW_S: f64 = 120.0;
-/// Least growth of the heading's standard deviation with time since the
-/// last training sample: 0.1° a minute.
-const STALE_SIGMA_RAD_PER_S: f64 = 0.1 * std::f64::consts::PI / 180.0 / 60.0;
-
-/// Largest yaw drift the fusion follows, rad/s: a gyro worse than 0.5°/s is
-/// broken, and a bound keeps one wild sample from sending the output spinning.
-const MAX_DRIFT_RAD_S: f64 = 0.5 * std::f64::consts::PI / 180.0;
-
-impl HeadingFusion {
-    fn new(tau_s: f64) -> Self {
-        HeadingFusion {
-            tau_s,
-            offset_rad: None,
-            rate_rad_s: 0.0,
-            last_t_s: f64::NEG_INFINITY,
-            variance_rad2: 0.0,
-            fused_ms_rad2: 0.0,
-            sample_ms_rad2: 0.0,
-            scored: 0,
-            weight_sum: 0.0,
-            growth_rad2_s: None,
-            last_trained_t_s: None,
-            extra_variance_rad2: 0.0,
-        }
-    }
-
-    /// The share of the per-sample variance left after fusion, in (0, 1].
-    fn variance_ratio(&self) -> f64 {
-        if self.sample_ms_rad2 > 0.0 && self.fused_ms_rad2.is_finite() {
-            (self.fused_ms_rad2 / self.sample_ms_rad2).clamp(0.05, 1.0)
-        } else {
-            1.0
-        }
-    }
-
-    /// `trained`: `attitude_yaw_rad` is the GPS-aided reference the model
-    /// just trained on.
-    /// `extra_variance_rad2`: a systematic part (a field anomaly) that the
-    /// fusion cannot average away.
-    fn update(
-        &mut self,
-        t_s: f64,
-        est: &Estimate,
-        attitude_yaw_rad: f64,
-        trained: bool,
-        ready: bool,
-        extra_variance_rad2: f64,
-    ) {
-        // Errors are scored once the model is ready: before, they are those
-        // of a model still learning, and would hold the means up for minutes.
-        let scored = trained && ready;
-        let z = angle::diff(est.heading_rad, attitude_yaw_rad);
-        if !z.is_finite() {
-            return;
-        }
-        match self.offset_rad {
-            Some(prev) if self.tau_s > 0.0 && t_s > self.last_t_s => {
-                let dt = t_s - self.last_t_s;
-                let predicted = prev + self.rate_rad_s * dt;
-                let nu = angle::diff(z, predicted);
-                // An average over τ weighted by inverse variance: a sample
-                // with a systematic error on top (an anomaly) counts for
-                // less, and so do those of a model still learning, which
-                // the ready model's samples soon outweigh.
-                let w = 1.0 / (est.variance_rad2 + extra_variance_rad2.max(0.0)).max(1e-12);
-                let alpha_tau = 1.0 - (-dt / self.tau_s).exp();
-                self.weight_sum = self.weight_sum * (1.0 - alpha_tau) + w;
-                let alpha = (w / self.weight_sum).clamp(0.0, 1.0);
-                // The rate is learned at τ's pace at most.
-                let a = alpha.min(alpha_tau);
-                let beta = 0.1 * a * a / (2.0 - a);
-                self.offset_rad = Some(angle::wrap_pi(predicted + alpha * nu));
-                self.rate_rad_s =
-                    (self.rate_rad_s + beta * nu / dt).clamp(-MAX_DRIFT_RAD_S, MAX_DRIFT_RAD_S);
-            }
-            Some(_) if self.tau_s > 0.0 => {}
-            _ => {
-                self.offset_rad = Some(z);
-                self.rate_rad_s = 0.0;
-                self.weight_sum =
-                    1.0 / (est.variance_rad2 + extra_variance_rad2.max(0.0)).max(1e-12);
-            }
-        }
-        if scored {
-            if let Some(o) = self.offset_rad {
-                let dt = self.last_trained_t_s.map_or(0.0, |p| (t_s - p).max(0.0));
-                // A mean over the first samples, then one over the window.
-                self.scored = self.scored.saturating_add(1);
-                let w = (1.0 / f64::from(self.scored)).max(1.0 - (-dt / VARIANCE_WINDOW_S).exp());
-                self.fused_ms_rad2 += w * (o * o - self.fused_ms_rad2);
-                self.sample_ms_rad2 += w * (z * z - self.sample_ms_rad2);
-            }
-        }
-        if trained {
-            self.last_trained_t_s = Some(t_s);
-        }
-        // What an anomaly put into the offset leaves it with τ.
-        let kept = if self.tau_s > 0.0 && t_s > self.last_t_s {
-            self.extra_variance_rad2 * (-(t_s - self.last_t_s) / self.tau_s).exp()
-        } else if self.tau_s > 0.0 {
-            self.extra_variance_rad2
-        } else {
-            0.0
-        };
-        self.extra_variance_rad2 = extra_variance_rad2.max(kept);
-        self.last_t_s = self.last_t_s.max(t_s);
-        self.variance_rad2 = est.variance_rad2;
-    }
-
-    fn reset(&mut self) {
-        self.offset_rad = None;
-        self.rate_rad_s = 0.0;
-        self.last_t_s = f64::NEG_INFINITY;
-    }
-
-    /// Heading at a time when the autopilot's yaw is `attitude_yaw_rad`, with its variance.
-    fn heading(&self, t_s: f64, attitude_yaw_rad: f64) -> Option<(f64, f64)> {
-        let o = self.offset_rad?;
-        // The autopilot's yaw drifts without GPS: grow the variance with the
-        // age of the newest magnetometer sample (0.5°/s, generous for a gyro).
-        let age = (t_s - self.last_t_s).max(0.0);
-        let drift = (0.5f64.to_radians() * age).powi(2);
-        let stale = self.last_trained_t_s.map_or(0.0, |t| {
-            let a = (t_s - t).max(0.0);
-            (STALE_SIGMA_RAD_PER_S * a)
-                .powi(2)
-                .max(self.growth_rad2_s.unwrap_or(0.0) * a)
-        });
-        Some((
-            angle::wrap_pi(attitude_yaw_rad + o + self.rate_rad_s * age),
-            self.variance_rad2 * self.variance_ratio() + self.extra_variance_rad2 + drift + stale,
-        ))
-    }
-}
-
 /// A magnetometer sample waiting for an attitude that brackets it.
 #[derive(Debug, Clone, Copy)]
 struct PendingMag {
     t_s: f64,
     field: [f64; 3],
-}
-
-/// Judges ATTITUDE's yaw as a training reference. A yaw increment between two
-/// ATTITUDEs that the autopilot's own rates (the yaw angle's rate from
-/// `yawspeed` and `pitchspeed` at that roll and pitch, integrated by the
-/// trapezoid rule) do not explain is a jump of the reference, not of the
-/// vehicle: a glitch, or a reset of the autopilot's yaw. The time around it
-/// is suspect (no training). A jump that is not undone is a lasting step; a
-/// ready model's predictions (the magnetometer's view) then decide whether
-/// the step is followed (the autopilot corrected its yaw towards the
-/// magnetometer) or taken out of the reference from then on (it did not: the
-/// vehicle did not turn, the gyro and the magnetometer agree on that).
-#[derive(Debug, Clone, Default)]
-struct ReferenceGuard {
-    /// The previous ATTITUDE: core time, yaw, yaw rate.
-    last: Option<(f64, f64, f64)>,
-    /// Core-time windows (from, to) around jumps: no training inside.
-    suspect: VecDeque<(f64, f64)>,
-    /// Steps taken out of ATTITUDE.yaw before it is trained on, rad.
-    correction_rad: f64,
-    /// A lasting step being judged.
-    judging: Option<StepJudgement>,
-}
-
-#[derive(Debug, Clone, Copy)]
-struct StepJudgement {
-    step_rad: f64,
-    votes: u32,
-    /// Squared disagreement of the model with the reference with the step
-    /// followed, and with it taken out.
-    se_follow: f64,
-    se_ignore: f64,
-}
-
-impl ReferenceGuard {
-    /// Increments over longer gaps are not judged: the rate may have changed.
-    const MAX_DT_S: f64 = 1.0;
-    /// Unexplained yaw allowed: this, plus half the increment the rate explains.
-    const TOLERANCE_RAD: f64 = 10.0 * std::f64::consts::PI / 180.0;
-    /// Magnetometer samples a lasting step is judged on.
-    const VOTES: u32 = 20;
-    const MAX_WINDOWS: usize = 16;
-
-    /// An ATTITUDE at core time `t_s`: the unexplained part of its yaw
-    /// increment when that is a jump. `hold_s` extends the suspect time past
-    /// it (samples may use an attitude up to that old).
-    fn on_attitude(&mut self, t_s: f64, yaw: f64, rate: f64, hold_s: f64) -> Option<f64> {
-        let last = self.last.replace((t_s, yaw, rate));
-        let (t0, yaw0, rate0) = last?;
-        let dt = t_s - t0;
-        if !(dt > 0.0 && dt <= Self::MAX_DT_S && rate.is_finite() && rate0.is_finite()) {
-            return None;
-        }
-        let explained = 0.5 * (rate + rate0) * dt;
-        let unexplained = angle::diff(angle::diff(yaw, yaw0), explained);
-        if unexplained.abs() <= Self::TOLERANCE_RAD + 0.5 * explained.abs() {
-            return None;
-        }
-        if self.suspect.len() == Self::MAX_WINDOWS {
-            self.suspect.pop_front();
-        }
-        self.suspect.push_back((t0, t_s + hold_s));
-        Some(unexplained)
-    }
-
-    /// A jump of `step` rad: judged while `ready` (there is a model to judge
-    /// with), else followed at once. A jump that undoes the one being judged
-    /// (a glitch) ends the judgement.
-    fn on_jump(&mut self, step: f64, ready: bool) {
-        let pending = self.judging.map_or(0.0, |j| j.step_rad);
-        let total = angle::wrap_pi(pending + step);
-        self.judging = (ready && total.abs() > Self::TOLERANCE_RAD).then_some(StepJudgement {
-            step_rad: total,
-            votes: 0,
-            se_follow: 0.0,
-            se_ignore: 0.0,
-        });
-    }
-
-    fn suspect(&mut self, t_s: f64) -> bool {
-        while self.suspect.front().is_some_and(|w| w.1 < t_s - 60.0) {
-            self.suspect.pop_front();
-        }
-        self.suspect.iter().any(|&(a, b)| t_s > a && t_s <= b)
-    }
-
-    /// The reference to train on for a sample at `t_s` whose attitude yaw is
-    /// `yaw` and whose prediction (before training) is `predicted`; `None`
-    /// while the reference is suspect or a step is being judged. A finished
-    /// judgement is returned as `(step, followed)`.
-    fn reference(
-        &mut self,
-        t_s: f64,
-        yaw: f64,
-        predicted: f64,
-    ) -> (Option<f64>, Option<(f64, bool)>) {
-        if self.suspect(t_s) {
-            return (None, None);
-        }
-        let Some(mut j) = self.judging else {
-            return (Some(angle::wrap_pi(yaw - self.correction_rad)), None);
-        };
-        if predicted.is_finite() {
-            let follow = angle::diff(yaw - self.correction_rad, predicted);
-            let ignore = angle::diff(yaw - self.correction_rad - j.step_rad, predicted);
-            j.se_follow += follow * follow;
-            j.se_ignore += ignore * ignore;
-            j.votes += 1;
-        }
-        if j.votes < Self::VOTES {
-            self.judging = Some(j);
-            return (None, None);
-        }
-        self.judging = None;
-        let followed = j.se_follow <= j.se_ignore;
-        if !followed {
-            self.correction_rad = angle::wrap_pi(self.correction_rad + j.step_rad);
-        }
-        (None, Some((j.step_rad, followed)))
-    }
-}
-
-/// The last position report: core time, latitude, longitude (degrees).
-#[derive(Debug, Clone, Copy)]
-struct Fix {
-    t_s: f64,
-    lat_deg: f64,
-    lon_deg: f64,
 }
 
 /// The sans-I/O bridge.
@@ -512,11 +202,8 @@ pub struct Bridge {
     expect_compass: Option<CompassId>,
     /// Whether ATTITUDE's yaw is fit to train on.
     reference: ReferenceGuard,
-    /// The previous position report of each source (GPS_RAW_INT,
-    /// GLOBAL_POSITION_INT), to tell a jump.
-    last_fix: [Option<Fix>; 2],
-    /// No training on samples up to this core time: GPS positions were jumping.
-    gps_suspect_until_s: f64,
+    /// Whether GPS positions were jumping (then the yaw is not trained on).
+    positions: PositionGuard,
     /// The yaw the fused heading is carried with.
     propagation: YawPropagation,
 }
@@ -570,8 +257,7 @@ impl Bridge {
             expect_system_id: None,
             expect_compass: None,
             reference: ReferenceGuard::default(),
-            last_fix: [None; 2],
-            gps_suspect_until_s: f64::NEG_INFINITY,
+            positions: PositionGuard::default(),
             propagation: YawPropagation::default(),
         }
     }
@@ -749,13 +435,19 @@ impl Bridge {
                 let was = self.gps.state();
                 let verdict = self.gps.on_report(self.clock.now_s(), &g, forced);
                 if g.fix_type >= 2 && (g.lat_deg != 0.0 || g.lon_deg != 0.0) {
-                    self.on_position(0, g.lat_deg, g.lon_deg, g.alt_m, obs);
+                    self.on_position(PositionSource::GpsRaw, g.lat_deg, g.lon_deg, g.alt_m, obs);
                 }
                 self.gps_changed(was, verdict.err(), obs);
             }
             Telemetry::Position(p) => {
                 if p.lat_deg != 0.0 || p.lon_deg != 0.0 {
-                    self.on_position(1, p.lat_deg, p.lon_deg, p.alt_m, obs);
+                    self.on_position(
+                        PositionSource::GlobalPosition,
+                        p.lat_deg,
+                        p.lon_deg,
+                        p.alt_m,
+                        obs,
+                    );
                 }
             }
             Telemetry::Battery { current_a } => self.current_a = Some(current_a),
@@ -1037,7 +729,7 @@ impl Bridge {
             if self.readiness.verdict().is_ok() {
                 self.ageing
                     .on_trained(p.t_s, &x, reference, self.model.as_ref());
-                self.fusion.growth_rad2_s = self.ageing.rate_rad2_s();
+                self.fusion.set_growth_rad2_s(self.ageing.rate_rad2_s());
             }
             let outcome = self.model.train(&x, reference);
             outcome_accepted = outcome.accepted;
@@ -1082,7 +774,7 @@ impl Bridge {
         predicted: &Estimate,
         obs: &mut dyn Observer,
     ) -> Option<f64> {
-        if t_s <= self.gps_suspect_until_s {
+        if self.positions.suspect(t_s) {
             self.counters.training_skipped_gps_jump += 1;
             obs.event(&Event::Refused {
                 t_s,
@@ -1125,40 +817,27 @@ impl Bridge {
         reference
     }
 
-    /// A position reported by `source` (0 GPS_RAW_INT, 1 GLOBAL_POSITION_INT):
-    /// used unless it is further from that source's previous report than the
-    /// vehicle could have gone (a GPS that claims a fix while jumping). A jump
-    /// also stops training for [`GPS_JUMP_HOLD_S`]. A position that stays
-    /// where it jumped to is taken at its second report.
+    /// A position reported by `source`: used unless it jumped (see
+    /// [`PositionGuard`]), which is counted and stops training for a while.
     fn on_position(
         &mut self,
-        source: usize,
+        source: PositionSource,
         lat_deg: f64,
         lon_deg: f64,
         alt_m: f64,
         obs: &mut dyn Observer,
     ) {
         let t_s = self.clock.now_s();
-        let fix = Fix {
-            t_s,
-            lat_deg,
-            lon_deg,
-        };
-        let Some(slot) = self.last_fix.get_mut(source) else {
+        if let Err(jump) = self.positions.check(source, t_s, lat_deg, lon_deg) {
+            self.counters.gps_position_jumps += 1;
+            obs.event(&Event::Refused {
+                t_s,
+                why: Refusal::GpsJump {
+                    distance_m: jump.distance_m,
+                    dt_s: jump.dt_s,
+                },
+            });
             return;
-        };
-        if let Some(last) = slot.replace(fix) {
-            let dt_s = (t_s - last.t_s).max(0.0);
-            let distance_m = heading::distance_m(last.lat_deg, last.lon_deg, lat_deg, lon_deg);
-            if !(distance_m <= MAX_SPEED_M_S * dt_s + POSITION_SLACK_M) {
-                self.counters.gps_position_jumps += 1;
-                self.gps_suspect_until_s = t_s + GPS_JUMP_HOLD_S;
-                obs.event(&Event::Refused {
-                    t_s,
-                    why: Refusal::GpsJump { distance_m, dt_s },
-                });
-                return;
-            }
         }
         self.position = Some((lat_deg, lon_deg, alt_m));
     }
@@ -1231,22 +910,13 @@ impl Bridge {
         self.readiness = Readiness::new(&self.cfg.readiness);
         self.fusion.reset();
         self.ageing = Ageing::default();
-        self.fusion.growth_rad2_s = None;
+        self.fusion.set_growth_rad2_s(None);
         self.reset_counter = self.reset_counter.wrapping_add(1);
     }
 }
 
 /// A gyro's full scale (2000°/s): a yaw rate beyond it is not a measurement.
 const MAX_GYRO_RATE_RAD_S: f64 = 34.9;
-
-/// Fastest a vehicle is taken to move between position reports (a fast
-/// fixed-wing), and what two reports of one place may differ by (GPS noise,
-/// the EKF's position against the receiver's).
-const MAX_SPEED_M_S: f64 = 150.0;
-const POSITION_SLACK_M: f64 = 100.0;
-/// Training stays off this long after a position jump: the autopilot's yaw
-/// leans on GPS and may have been pulled by it.
-const GPS_JUMP_HOLD_S: f64 = 2.0;
 
 /// Whether a field of `magnitude` mG can be a compass reading: within a
 /// factor of four of the Earth's field where it is known (hard and soft iron
@@ -1264,124 +934,12 @@ fn field_is_plausible(magnitude: f64, earth_ned_mgauss: Option<[f64; 3]>) -> boo
     magnitude >= lo && magnitude <= hi
 }
 
-/// Position variance sent: the bridge knows no position, so a large finite
-/// one (10 m standard deviation) that no autopilot will lean on.
-const POSITION_VARIANCE_M2: f32 = 100.0;
-/// Roll and pitch come from the autopilot's own ATTITUDE; (1°)² says so.
-const TILT_VARIANCE_RAD2: f32 = 3.046e-4;
-
-/// VISION_POSITION_ESTIMATE carrying a heading: finite position (0, 0, 0)
-/// because ArduPilot drops a sample with NaN position, yaw variance at index 20
-/// of the upper-triangular 6×6 pose covariance.
-pub fn vision_position_estimate(
-    usec: u64,
-    roll_rad: f64,
-    pitch_rad: f64,
-    yaw_rad: f64,
-    yaw_variance_rad2: f64,
-    reset_counter: u8,
-) -> MavMessage {
-    let mut covariance = [0f32; 21];
-    covariance[0] = POSITION_VARIANCE_M2; // x x
-    covariance[6] = POSITION_VARIANCE_M2; // y y
-    covariance[11] = POSITION_VARIANCE_M2; // z z
-    covariance[15] = TILT_VARIANCE_RAD2; // roll roll
-    covariance[18] = TILT_VARIANCE_RAD2; // pitch pitch
-    covariance[20] = yaw_variance_rad2 as f32; // yaw yaw
-    MavMessage::VISION_POSITION_ESTIMATE(VISION_POSITION_ESTIMATE_DATA {
-        usec,
-        x: 0.0,
-        y: 0.0,
-        z: 0.0,
-        roll: roll_rad as f32,
-        pitch: pitch_rad as f32,
-        yaw: yaw_rad as f32,
-        covariance,
-        reset_counter,
-    })
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use mavlink::dialects::ardupilotmega::{
         MavAutopilot, MavModeFlag, MavState, MavType, ATTITUDE_DATA, HEARTBEAT_DATA, RAW_IMU_DATA,
     };
-
-    /// A vehicle turning at 10°/s; ATTITUDE drifts 0.05°/s off the truth;
-    /// the compensated magnetometer heading is the truth plus ±0.5° noise,
-    /// at 1 Hz. The output is asked for at 10 Hz.
-    fn fused_run(tau_s: f64, seconds: f64) -> (f64, f64) {
-        let mut f = HeadingFusion::new(tau_s);
-        let mut rng = crate::estimator::rng::SplitMix64::new(3);
-        let (mut max_step_err, mut last_err) = (0.0f64, 0.0);
-        let mut prev: Option<(f64, f64)> = None;
-        for k in 0..(seconds * 10.0) as usize {
-            let t = k as f64 * 0.1;
-            let truth = angle::wrap_pi((10.0 * t).to_radians());
-            let att = angle::wrap_pi(truth + (0.05 * t).to_radians());
-            if k % 10 == 0 {
-                let est = Estimate {
-                    heading_rad: angle::wrap_pi(truth + 0.5f64.to_radians() * rng.normal()),
-                    variance_rad2: 0.5f64.to_radians().powi(2),
-                };
-                f.update(t, &est, att, false, true, 0.0);
-            }
-            let (yaw, var) = f.heading(t, att).unwrap();
-            assert!(var > 0.0 && var.is_finite());
-            if let Some((p_yaw, p_truth)) = prev {
-                // Between two outputs the heading moves as the vehicle does.
-                // Scored after the first 10 s: the first samples start a
-                // running mean (a step of half the second sample's noise),
-                // and no heading is sent before 150 have trained the model.
-                let step = angle::diff(yaw, p_yaw) - angle::diff(truth, p_truth);
-                if t > 10.0 {
-                    max_step_err = max_step_err.max(step.abs());
-                }
-            }
-            prev = Some((yaw, truth));
-            last_err = angle::diff(yaw, truth);
-        }
-        (max_step_err.to_degrees(), last_err.abs().to_degrees())
-    }
-
-    #[test]
-    fn fused_output_moves_with_the_vehicle_and_follows_the_autopilots_drift() {
-        let (step, _) = fused_run(5.0, 40.0);
-        // A staircase would jump by the 1 Hz sample's noise (0.5°) and the
-        // drift; the fused output steps by what the motion did, within 0.25°.
-        assert!(step < 0.25, "largest step error {step}°");
-        // After two minutes the offset has learned the 0.05°/s drift: no lag.
-        let (_, err) = fused_run(5.0, 120.0);
-        assert!(err < 0.3, "error after 120 s {err}°");
-        // Without fusion each sample is carried alone: jumps of the noise.
-        let (step0, _) = fused_run(0.0, 40.0);
-        assert!(step0 > step, "tau 0: {step0}° vs {step}°");
-    }
-
-    #[test]
-    fn fused_variance_shrinks_by_what_training_showed_and_grows_when_stale() {
-        let mut f = HeadingFusion::new(5.0);
-        let mut rng = crate::estimator::rng::SplitMix64::new(4);
-        let var = 1f64.to_radians().powi(2);
-        for k in 0..3000 {
-            let t = k as f64 * 0.1;
-            let est = Estimate {
-                heading_rad: 1.0 + 1f64.to_radians() * rng.normal(),
-                variance_rad2: var,
-            };
-            f.update(t, &est, 1.0, true, true, 0.0);
-        }
-        // White noise of 1° averaged over 5 s of 10 Hz samples: about a tenth.
-        let (_, v) = f.heading(300.0, 1.0).unwrap();
-        assert!(v < 0.2 * var && v > 0.01 * var, "ratio {}", v / var);
-        let (_, later) = f.heading(300.0 + 600.0, 1.0).unwrap();
-        let (_, fresh) = f.heading(300.0, 1.0).unwrap();
-        assert!(
-            later > fresh,
-            "ten minutes without training: more uncertain"
-        );
-    }
 
     fn header(sys: u32, comp: u8) -> MavHeader {
         MavHeader {
@@ -1482,59 +1040,6 @@ mod tests {
     }
 
     #[test]
-    fn given_a_one_sample_yaw_glitch_then_the_time_around_it_is_not_trained_on() {
-        let mut g = ReferenceGuard::default();
-        let deg = f64::to_radians;
-        // Turning at 10°/s, ATTITUDE at 10 Hz; the sample at 1.0 s reads 60° off.
-        let mut jumps = Vec::new();
-        for k in 0..20 {
-            let t = k as f64 * 0.1;
-            let yaw = deg(10.0 * t) + if k == 10 { deg(60.0) } else { 0.0 };
-            if let Some(j) = g.on_attitude(t, yaw, deg(10.0), 0.6) {
-                jumps.push(j);
-                g.on_jump(j, true);
-            }
-        }
-        assert_eq!(jumps.len(), 2);
-        assert!((jumps[0] - deg(60.0)).abs() < 1e-9 && (jumps[1] + deg(60.0)).abs() < 1e-9);
-        // Undone: nothing left to judge, no correction.
-        assert!(g.judging.is_none() && g.correction_rad == 0.0);
-        assert_eq!(g.reference(0.85, 0.0, 0.0).0, Some(0.0));
-        for t in [0.95, 1.0, 1.05, 1.6] {
-            assert_eq!(g.reference(t, 0.0, 0.0).0, None, "{t}");
-        }
-        assert!(g.reference(1.75, 0.3, 0.3).0.is_some());
-    }
-
-    #[test]
-    fn given_a_lasting_step_the_magnetometer_decides_whether_it_is_followed() {
-        let deg = f64::to_radians;
-        for (model_agrees_with_new_yaw, followed) in [(false, false), (true, true)] {
-            let mut g = ReferenceGuard::default();
-            g.on_attitude(0.0, deg(30.0), 0.0, 0.6);
-            let jump = g.on_attitude(0.1, deg(120.0), 0.0, 0.6).unwrap();
-            g.on_jump(jump, true);
-            let predicted = if model_agrees_with_new_yaw {
-                deg(120.0)
-            } else {
-                deg(30.0)
-            };
-            let mut verdict = None;
-            for k in 0..ReferenceGuard::VOTES {
-                let (r, v) = g.reference(1.0 + k as f64 * 0.1, deg(120.0), predicted);
-                assert_eq!(r, None);
-                verdict = verdict.or(v);
-            }
-            let (step, f) = verdict.unwrap();
-            assert!((step - deg(90.0)).abs() < 1e-9);
-            assert_eq!(f, followed);
-            let r = g.reference(5.0, deg(120.0), predicted).0.unwrap();
-            let want = if followed { deg(120.0) } else { deg(30.0) };
-            assert!((r - want).abs() < 1e-9, "{}", r.to_degrees());
-        }
-    }
-
-    #[test]
     fn a_field_near_zero_or_far_beyond_the_earths_is_no_compass_reading() {
         let earth = Some([200.0, 0.0, 400.0]);
         assert!(field_is_plausible(450.0, earth));
@@ -1544,18 +1049,5 @@ mod tests {
         assert!(!field_is_plausible(f64::NAN, earth));
         assert!(field_is_plausible(450.0, None));
         assert!(!field_is_plausible(5.0, None));
-    }
-
-    #[test]
-    fn the_heading_message_is_well_formed() {
-        let MavMessage::VISION_POSITION_ESTIMATE(v) =
-            vision_position_estimate(5, 0.1, -0.2, 3.0, 1e-4, 7)
-        else {
-            panic!("wrong message")
-        };
-        assert_eq!((v.x, v.y, v.z), (0.0, 0.0, 0.0));
-        assert_eq!(v.covariance[20], 1e-4);
-        assert!(v.covariance.iter().all(|c| c.is_finite() && *c >= 0.0));
-        assert_eq!((v.yaw, v.reset_counter), (3.0, 7));
     }
 }

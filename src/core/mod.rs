@@ -5,5 +5,6 @@
 
 pub mod bridge;
 pub mod citizen;
+pub mod output;
 pub mod state;
 pub mod telemetry;

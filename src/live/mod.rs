@@ -11,7 +11,6 @@ pub mod signing;
 pub mod store;
 
 use std::future::Future;
-use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -614,16 +613,6 @@ pub struct Status {
     pub rates_hz: [Option<f64>; 4],
 }
 
-/// Writes `text` to `path` atomically: a temporary file beside it, then a
-/// rename, so a reader never sees half a file.
-fn write_atomic(path: &Path, text: &str) -> std::io::Result<()> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    std::fs::write(&tmp, text)?;
-    std::fs::rename(&tmp, path)
-}
-
 /// Aborts the task it owns when dropped, so no task outlives `run`.
 struct TaskGuard<T>(JoinHandle<T>);
 
@@ -987,10 +976,11 @@ fn report_status(core: &LiveCore, cfg: &Config, saver: Option<&Saver>, throttle:
         s.bad_signature_dropped
     );
     if let Some(p) = &cfg.state.status_file {
-        // A few hundred bytes every 10 s: blocking the runtime for it is cheaper than a thread.
+        // A few hundred bytes every 10 s, one fsync: blocking the runtime
+        // for it is cheaper than a thread.
         let r = serde_json::to_string(&s)
             .map_err(std::io::Error::other)
-            .and_then(|j| write_atomic(p, &(j + "\n")));
+            .and_then(|j| store::write_atomic(p, (j + "\n").as_bytes(), &store::SyncWriter));
         if let Err(e) = r {
             if throttle.ready() {
                 tracing::warn!(

@@ -5,7 +5,7 @@
 
 use nalgebra::{Matrix3, Vector3};
 
-use super::rng::Rng;
+use crate::estimator::rng::Xoshiro256;
 
 /// Standard gravity, m/s².
 pub(crate) const G: f64 = 9.80665;
@@ -180,10 +180,10 @@ impl NoiseOscillator {
     }
 
     /// `gain` scales the excitation (0 at rest: the oscillation dies out).
-    pub(crate) fn advance(&mut self, dt: f64, gain: f64, rng: &mut Rng) -> (f64, f64) {
+    pub(crate) fn advance(&mut self, dt: f64, gain: f64, rng: &mut Xoshiro256) -> (f64, f64) {
         let x0 = self.x;
         let phi = (-dt / self.tau_f).exp();
-        self.f = phi * self.f + self.sigma_f * (1.0 - phi * phi).sqrt() * rng.gauss();
+        self.f = phi * self.f + self.sigma_f * (1.0 - phi * phi).sqrt() * rng.normal();
         let a = -self.w * self.w * self.x - 2.0 * self.zeta * self.w * self.v + gain * self.f;
         self.v += a * dt;
         self.x += self.v * dt;

@@ -17,8 +17,8 @@
 use nalgebra::{Matrix3, Vector3};
 
 use super::kinematics::{rot_x, rot_y, rot_z, tilt_compensated_heading};
-use super::rng::{GaussMarkov, Rng};
 use crate::estimator::angle;
+use crate::estimator::rng::{GaussMarkov, Xoshiro256};
 
 /// Which statistic of the level heading sweep the scaling aims at.
 #[derive(Debug, Clone, Copy)]
@@ -92,8 +92,8 @@ struct Shape {
 
 impl Shape {
     /// Draws a shape and returns it with the mounting angles (roll, pitch, yaw °).
-    fn draw(r: &MagRanges, rng: &mut Rng) -> (Shape, [f64; 3]) {
-        let mut sym = |a: f64| rng.range(-a, a);
+    fn draw(r: &MagRanges, rng: &mut Xoshiro256) -> (Shape, [f64; 3]) {
+        let mut sym = |a: f64| rng.uniform(-a, a);
         let (d1, d2, d3, xy) = (
             sym(r.soft_diag),
             sym(r.soft_diag),
@@ -214,9 +214,9 @@ pub(crate) struct MagModel {
 }
 
 impl MagModel {
-    pub(crate) fn draw(r: &MagRanges, field: &Field, dt_s: f64, rng: &mut Rng) -> Self {
+    pub(crate) fn draw(r: &MagRanges, field: &Field, dt_s: f64, rng: &mut Xoshiro256) -> Self {
         let target = match r.target {
-            ErrorTarget::PeakDeg(lo, hi) | ErrorTarget::RmsDeg(lo, hi) => rng.range(lo, hi),
+            ErrorTarget::PeakDeg(lo, hi) | ErrorTarget::RmsDeg(lo, hi) => rng.uniform(lo, hi),
         };
         // Redraw the shape (from the same stream, so still deterministic) until
         // the error curve is as peaked as the scenario asks; keep the best.
@@ -281,7 +281,7 @@ impl MagModel {
     }
 
     /// Advances the drift by one tick.
-    pub(crate) fn step_drift(&mut self, rng: &mut Rng) {
+    pub(crate) fn step_drift(&mut self, rng: &mut Xoshiro256) {
         for (d, max) in self.drift.iter_mut().zip(self.drift_max_mg.iter_mut()) {
             let x = d.step(rng);
             *max = max.max(x.abs());
@@ -293,14 +293,14 @@ impl MagModel {
         &self,
         b_body_mg: Vector3<f64>,
         current_a: f64,
-        rng: &mut Rng,
+        rng: &mut Xoshiro256,
     ) -> Vector3<f64> {
         let drift = Vector3::new(
             self.drift[0].value(),
             self.drift[1].value(),
             self.drift[2].value(),
         );
-        let noise = Vector3::new(rng.gauss(), rng.gauss(), rng.gauss()) * self.noise_mg;
+        let noise = Vector3::new(rng.normal(), rng.normal(), rng.normal()) * self.noise_mg;
         self.s * b_body_mg + self.hard_mg + self.current_mg_per_a * current_a + drift + noise
     }
 }
@@ -308,7 +308,7 @@ impl MagModel {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::rng::Stream;
+    use crate::sim::stream::Stream;
 
     fn munich() -> Field {
         Field {
@@ -338,7 +338,7 @@ mod tests {
             max_rms_to_peak: 1.0,
         };
         for seed in 0..50 {
-            let mut rng = Rng::new(seed, Stream::Params);
+            let mut rng = Stream::Params.rng(seed);
             let m = MagModel::draw(&r, &munich(), 0.005, &mut rng);
             assert!(
                 m.sweep_peak_deg > 12.99 && m.sweep_peak_deg < 15.01,
@@ -351,7 +351,7 @@ mod tests {
     #[test]
     fn a_perfect_sensor_reads_the_field() {
         let m = MagModel::perfect(0.005);
-        let mut rng = Rng::new(1, Stream::Mag);
+        let mut rng = Stream::Mag.rng(1);
         let b = Vector3::new(100.0, -50.0, 400.0);
         assert!((m.measure(b, 10.0, &mut rng) - b).norm() < 1e-12);
     }

@@ -24,9 +24,9 @@
 
 mod kinematics;
 mod magnetometer;
-mod rng;
 mod scenario;
 pub mod standin;
+mod stream;
 mod telemetry;
 mod vehicles;
 
@@ -49,11 +49,12 @@ use world_magnetic_model::GeomagneticField;
 pub use scenario::{ParseScenarioError, Scenario};
 
 use crate::estimator::angle;
+use crate::estimator::rng::Xoshiro256;
 use crate::tlog::{Frame, TlogWriter};
 use kinematics::{tilt_compensated_heading, Geodetic};
 use magnetometer::{Field, MagModel};
-use rng::{Rng, Stream};
 use scenario::ScenarioSpec;
+use stream::Stream;
 use telemetry::{AttitudeEstimator, Battery, EkfPosition, GpsReceiver, Imu, DT, TICK_HZ, TICK_US};
 
 /// Longest run accepted, s.
@@ -373,7 +374,7 @@ struct Recorder<'a, W: Write> {
     bytes: u64,
     records: u64,
     counts: BTreeMap<String, u64>,
-    jitter: Rng,
+    jitter: Xoshiro256,
 }
 
 impl<W: Write> Recorder<'_, W> {
@@ -381,7 +382,7 @@ impl<W: Write> Recorder<'_, W> {
     /// non-negative delay (none for the very first record), never earlier
     /// than the previous one.
     fn stamp(&mut self, tick: u64) -> u64 {
-        let delay = (self.jitter.uniform() * 1200.0) as u64;
+        let delay = (self.jitter.next_f64() * 1200.0) as u64;
         let nominal = self.start_us + tick * TICK_US;
         match self.last_us {
             None => nominal,
@@ -463,15 +464,15 @@ fn run<W: Write>(
     let geo = Geodetic::new(spec.lat_deg, spec.lon_deg, spec.alt_msl_m);
 
     let seed = opts.seed;
-    let mut params_rng = Rng::new(seed, Stream::Params);
-    let mut mission_rng = Rng::new(seed, Stream::Mission);
-    let mut traj_rng = Rng::new(seed, Stream::Trajectory);
-    let mut mag_rng = Rng::new(seed, Stream::Mag);
-    let mut imu_rng = Rng::new(seed, Stream::Imu);
-    let mut att_rng = Rng::new(seed, Stream::Attitude);
-    let mut gps_rng = Rng::new(seed, Stream::Gps);
-    let mut outage_rng = Rng::new(seed, Stream::Outage);
-    let mut power_rng = Rng::new(seed, Stream::Power);
+    let mut params_rng = Stream::Params.rng(seed);
+    let mut mission_rng = Stream::Mission.rng(seed);
+    let mut traj_rng = Stream::Trajectory.rng(seed);
+    let mut mag_rng = Stream::Mag.rng(seed);
+    let mut imu_rng = Stream::Imu.rng(seed);
+    let mut att_rng = Stream::Attitude.rng(seed);
+    let mut gps_rng = Stream::Gps.rng(seed);
+    let mut outage_rng = Stream::Outage.rng(seed);
+    let mut power_rng = Stream::Power.rng(seed);
 
     let mut mag = if perfect_mag {
         MagModel::perfect(DT)
@@ -508,7 +509,7 @@ fn run<W: Write>(
         bytes: 0,
         records: 0,
         counts: BTreeMap::new(),
-        jitter: Rng::new(seed, Stream::Jitter),
+        jitter: Stream::Jitter.rng(seed),
     };
 
     let ticks = (seconds * f64::from(TICK_HZ)).round().max(1.0) as u64;
@@ -548,8 +549,8 @@ fn run<W: Write>(
         }
         if sys.due(tick) {
             let ts = rec.stamp(tick);
-            let measured = truth.current_a + 0.1 * power_rng.gauss();
-            let load = 180 + (power_rng.uniform() * 120.0) as u16;
+            let measured = truth.current_a + 0.1 * power_rng.normal();
+            let load = 180 + (power_rng.next_f64() * 120.0) as u16;
             let msg =
                 MavMessage::SYS_STATUS(telemetry::sys_status(&battery, measured, out_now, load));
             rec.write(ts, "SYS_STATUS", &msg)?;

@@ -8,10 +8,10 @@ use std::str::FromStr;
 use mavlink::dialects::ardupilotmega::MavType;
 
 use super::magnetometer::{ErrorTarget, MagRanges};
-use super::rng::Rng;
 use super::vehicles::{
     Copter, CopterParams, GroundParams, GroundVehicle, Plane, PlaneParams, Track, Vehicle,
 };
+use crate::estimator::rng::Xoshiro256;
 
 /// A simulated run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -321,7 +321,7 @@ impl Scenario {
     }
 
     /// The vehicle, with its mission drawn from `rng`.
-    pub(crate) fn vehicle(self, duration_s: f64, dt: f64, rng: &mut Rng) -> Vehicle {
+    pub(crate) fn vehicle(self, duration_s: f64, dt: f64, rng: &mut Xoshiro256) -> Vehicle {
         match self {
             Scenario::CarLoop => Vehicle::Ground(Box::new(GroundVehicle::new(GroundParams {
                 track: Track::RoundedRect {
@@ -329,7 +329,7 @@ impl Scenario {
                     short_m: 100.0,
                     corner_m: 150.0,
                 },
-                course0_rad: rng.range(0.0, TAU),
+                course0_rad: rng.uniform(0.0, TAU),
                 start_delay_s: 5.0,
                 cruise_m_s: 10.9,
                 turn_slowdown_m_s: 2.1,
@@ -341,7 +341,7 @@ impl Scenario {
             }))),
             Scenario::Figure8 => Vehicle::Ground(Box::new(GroundVehicle::new(GroundParams {
                 track: Track::FigureEight { lobe_m: 130.0 },
-                course0_rad: rng.range(0.0, TAU),
+                course0_rad: rng.uniform(0.0, TAU),
                 start_delay_s: 5.0,
                 cruise_m_s: 4.5,
                 turn_slowdown_m_s: 1.0,
@@ -352,15 +352,15 @@ impl Scenario {
                 road_hz: 2.0,
             }))),
             Scenario::CopterSurvey => {
-                let wind_dir = rng.range(0.0, TAU);
-                let wind_speed = rng.range(1.5, 3.0);
+                let wind_dir = rng.uniform(0.0, TAU);
+                let wind_speed = rng.uniform(1.5, 3.0);
                 Vehicle::Copter(Box::new(Copter::new(
                     CopterParams {
                         cycle_s: self.default_seconds(),
-                        survey_heading_rad: rng.range(0.0, TAU),
-                        initial_yaw_rad: rng.range(-std::f64::consts::PI, std::f64::consts::PI),
+                        survey_heading_rad: rng.uniform(0.0, TAU),
+                        initial_yaw_rad: rng.uniform(-std::f64::consts::PI, std::f64::consts::PI),
                         wind_ned_m_s: [wind_speed * wind_dir.cos(), wind_speed * wind_dir.sin()],
-                        hover_current_a: rng.range(15.0, 18.0),
+                        hover_current_a: rng.uniform(15.0, 18.0),
                     },
                     dt,
                     rng,
@@ -368,7 +368,7 @@ impl Scenario {
             }
             Scenario::PlaneOrbit => Vehicle::Plane(Box::new(Plane::new(
                 PlaneParams {
-                    course0_rad: rng.range(0.0, TAU),
+                    course0_rad: rng.uniform(0.0, TAU),
                     altitude_agl_m: 100.0,
                     duration_s,
                 },

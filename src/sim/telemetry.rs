@@ -12,10 +12,10 @@ use mavlink::dialects::ardupilotmega::{
 use nalgebra::Vector3;
 
 use super::kinematics::{Geodetic, G};
-use super::rng::{GaussMarkov, Rng};
 use super::scenario::{BatterySpec, ImuSpec};
 use super::vehicles::Truth;
 use crate::estimator::angle;
+use crate::estimator::rng::{GaussMarkov, Xoshiro256};
 
 /// Internal simulation rate; every message rate divides it.
 pub(crate) const TICK_HZ: u32 = 200;
@@ -57,7 +57,7 @@ pub(crate) struct AttitudeEstimator {
 const YAW_RECOVERY_TAU_S: f64 = 6.0;
 
 impl AttitudeEstimator {
-    pub(crate) fn new(dt: f64, rng: &mut Rng) -> Self {
+    pub(crate) fn new(dt: f64, rng: &mut Xoshiro256) -> Self {
         AttitudeEstimator {
             roll: GaussMarkov::stationary(deg(0.12), 3.0, dt, rng),
             pitch: GaussMarkov::stationary(deg(0.12), 3.0, dt, rng),
@@ -68,11 +68,17 @@ impl AttitudeEstimator {
         }
     }
 
-    pub(crate) fn step(&mut self, dt: f64, gps_out: bool, rng: &mut Rng, outage_rng: &mut Rng) {
+    pub(crate) fn step(
+        &mut self,
+        dt: f64,
+        gps_out: bool,
+        rng: &mut Xoshiro256,
+        outage_rng: &mut Xoshiro256,
+    ) {
         self.roll.step(rng);
         self.pitch.step(rng);
         self.yaw.step(rng);
-        let w = rng.gauss();
+        let w = rng.normal();
         if gps_out {
             if !self.was_out {
                 self.drift_rate = outage_rng.signed(deg(0.035), deg(0.08));
@@ -105,7 +111,7 @@ pub(crate) struct EkfPosition {
 }
 
 impl EkfPosition {
-    pub(crate) fn new(dt: f64, rng: &mut Rng) -> Self {
+    pub(crate) fn new(dt: f64, rng: &mut Xoshiro256) -> Self {
         EkfPosition {
             err: [
                 GaussMarkov::stationary(0.25, 20.0, dt, rng),
@@ -118,14 +124,20 @@ impl EkfPosition {
         }
     }
 
-    pub(crate) fn step(&mut self, dt: f64, gps_out: bool, rng: &mut Rng, outage_rng: &mut Rng) {
+    pub(crate) fn step(
+        &mut self,
+        dt: f64,
+        gps_out: bool,
+        rng: &mut Xoshiro256,
+        outage_rng: &mut Xoshiro256,
+    ) {
         for e in &mut self.err {
             e.step(rng);
         }
         if gps_out {
             if !self.was_out {
-                let dir = outage_rng.range(0.0, TAU);
-                let speed = outage_rng.range(0.1, 0.4);
+                let dir = outage_rng.uniform(0.0, TAU);
+                let speed = outage_rng.uniform(0.1, 0.4);
                 self.dr_vel = Vector3::new(speed * dir.cos(), speed * dir.sin(), 0.0);
             }
             self.dr_pos += self.dr_vel * dt;
@@ -181,7 +193,7 @@ pub(crate) struct GpsReceiver {
 }
 
 impl GpsReceiver {
-    pub(crate) fn new(dt: f64, rng: &mut Rng) -> Self {
+    pub(crate) fn new(dt: f64, rng: &mut Xoshiro256) -> Self {
         GpsReceiver {
             err: [
                 GaussMarkov::stationary(0.5, 40.0, dt, rng),
@@ -198,7 +210,7 @@ impl GpsReceiver {
         }
     }
 
-    pub(crate) fn step(&mut self, rng: &mut Rng) {
+    pub(crate) fn step(&mut self, rng: &mut Xoshiro256) {
         for e in &mut self.err {
             e.step(rng);
         }
@@ -216,11 +228,11 @@ impl GpsReceiver {
         time_usec: u64,
         t_s: f64,
         no_fix: bool,
-        rng: &mut Rng,
+        rng: &mut Xoshiro256,
     ) -> GPS_RAW_INT_DATA {
         // The same draws in both branches keep the stream aligned.
-        let vel_noise = Vector3::new(rng.gauss(), rng.gauss(), rng.gauss()) * 0.05;
-        let u_sats = rng.uniform();
+        let vel_noise = Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 0.05;
+        let u_sats = rng.next_f64();
         if no_fix {
             self.was_out = true;
             let (lat, lon, alt, alt_ellipsoid) = self.last_fix.unwrap_or_else(|| {
@@ -310,8 +322,8 @@ pub(crate) struct Imu {
 }
 
 impl Imu {
-    pub(crate) fn draw(spec: &ImuSpec, rng: &mut Rng) -> Self {
-        let mut b = |m: f64| rng.range(-m, m);
+    pub(crate) fn draw(spec: &ImuSpec, rng: &mut Xoshiro256) -> Self {
+        let mut b = |m: f64| rng.uniform(-m, m);
         Imu {
             gyro_bias_mrad_s: Vector3::new(
                 b(spec.gyro_bias_mrad_s),
@@ -329,9 +341,13 @@ impl Imu {
     }
 
     /// (specific force mG, body rates mrad/s).
-    pub(crate) fn measure(&self, truth: &Truth, rng: &mut Rng) -> (Vector3<f64>, Vector3<f64>) {
-        let na = Vector3::new(rng.gauss(), rng.gauss(), rng.gauss());
-        let ng = Vector3::new(rng.gauss(), rng.gauss(), rng.gauss());
+    pub(crate) fn measure(
+        &self,
+        truth: &Truth,
+        rng: &mut Xoshiro256,
+    ) -> (Vector3<f64>, Vector3<f64>) {
+        let na = Vector3::new(rng.normal(), rng.normal(), rng.normal());
+        let ng = Vector3::new(rng.normal(), rng.normal(), rng.normal());
         let acc =
             truth.specific_force_body() * (1000.0 / G) + self.accel_bias_mg + na * self.accel_noise;
         let gyro = truth.body_rates() * 1000.0 + self.gyro_bias_mrad_s + ng * self.gyro_noise;
@@ -462,10 +478,10 @@ pub(crate) fn attitude(
     truth: &Truth,
     errors: [f64; 3],
     time_boot_ms: u32,
-    rng: &mut Rng,
+    rng: &mut Xoshiro256,
 ) -> ATTITUDE_DATA {
-    let white = [rng.gauss(), rng.gauss(), rng.gauss()];
-    let rate_noise = Vector3::new(rng.gauss(), rng.gauss(), rng.gauss()) * 3e-4;
+    let white = [rng.normal(), rng.normal(), rng.normal()];
+    let rate_noise = Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 3e-4;
     let w = truth.body_rates() + rate_noise;
     let e = truth.euler_rad;
     ATTITUDE_DATA {

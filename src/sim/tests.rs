@@ -72,8 +72,8 @@ fn name(msg: &MavMessage) -> &'static str {
 }
 
 fn truth_run(scenario: Scenario, seconds: f64, seed: u64) -> Vec<vehicles::Truth> {
-    let mut mission_rng = Rng::new(seed, Stream::Mission);
-    let mut traj_rng = Rng::new(seed, Stream::Trajectory);
+    let mut mission_rng = Stream::Mission.rng(seed);
+    let mut traj_rng = Stream::Trajectory.rng(seed);
     let mut v = scenario.vehicle(seconds, DT, &mut mission_rng);
     let ticks = (seconds * f64::from(TICK_HZ)).round() as u64;
     (0..ticks).map(|_| v.advance(DT, &mut traj_rng)).collect()

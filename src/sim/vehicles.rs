@@ -16,8 +16,8 @@ use std::f64::consts::{PI, TAU};
 use nalgebra::Vector3;
 
 use super::kinematics::{self, MoveProfile, NoiseOscillator, Tracker2, G};
-use super::rng::{GaussMarkov, Rng};
 use crate::estimator::angle;
+use crate::estimator::rng::{GaussMarkov, Xoshiro256};
 
 /// The true state at one tick.
 #[derive(Debug, Clone, Copy)]
@@ -71,7 +71,7 @@ pub(crate) enum Vehicle {
 
 impl Vehicle {
     /// The truth at the current tick; then steps the state by `dt`.
-    pub(crate) fn advance(&mut self, dt: f64, rng: &mut Rng) -> Truth {
+    pub(crate) fn advance(&mut self, dt: f64, rng: &mut Xoshiro256) -> Truth {
         match self {
             Vehicle::Ground(v) => v.advance(dt, rng),
             Vehicle::Copter(v) => v.advance(dt, rng),
@@ -218,7 +218,7 @@ impl GroundVehicle {
         }
     }
 
-    fn advance(&mut self, dt: f64, rng: &mut Rng) -> Truth {
+    fn advance(&mut self, dt: f64, rng: &mut Xoshiro256) -> Truth {
         let p = self.p;
         let k = p.track.curvature(self.s);
         let k_peak = p.track.peak_curvature();
@@ -526,7 +526,7 @@ const SPIN_RATE: f64 = 60.0 * PI / 180.0;
 const COPTER_MAX_YAW_RATE: f64 = 202.0 * PI / 180.0;
 
 impl Copter {
-    pub(crate) fn new(p: CopterParams, dt: f64, rng: &mut Rng) -> Self {
+    pub(crate) fn new(p: CopterParams, dt: f64, rng: &mut Xoshiro256) -> Self {
         let gust_n = GaussMarkov::stationary(0.8, 6.0, dt, rng);
         let gust_e = GaussMarkov::stationary(0.8, 6.0, dt, rng);
         let current_noise = GaussMarkov::stationary(0.6, 0.5, dt, rng);
@@ -643,7 +643,7 @@ impl Copter {
             .max(1.0)
     }
 
-    fn advance(&mut self, dt: f64, rng: &mut Rng) -> Truth {
+    fn advance(&mut self, dt: f64, rng: &mut Xoshiro256) -> Truth {
         let cycle = self.cycle_len();
         if self.t - self.cycle_start >= cycle {
             self.cycle_start += cycle;
@@ -801,7 +801,7 @@ const PLANE_ALPHA0: f64 = 2.5 * PI / 180.0;
 const PLANE_CRUISE_M_S: f64 = 20.0;
 
 impl Plane {
-    pub(crate) fn new(p: PlaneParams, dt: f64, rng: &mut Rng) -> Self {
+    pub(crate) fn new(p: PlaneParams, dt: f64, rng: &mut Xoshiro256) -> Self {
         let mut legs = Vec::new();
         let mut t = 0.0;
         let mut i = 0usize;
@@ -812,18 +812,18 @@ impl Plane {
                 2 => 2.0,
                 _ => 0.0,
             };
-            let speed = rng.range(19.0, 22.0);
+            let speed = rng.uniform(19.0, 22.0);
             legs.push(PlaneLeg {
                 t0: t,
                 bank_rad: 0.0,
                 vd_m_s: vd,
                 speed_m_s: speed,
             });
-            t += rng.range(15.0, 25.0);
+            t += rng.uniform(15.0, 25.0);
             // Orbit: right, right, left, left; 1.5 or 2.5 turns, so each orbit
             // reverses the course and the pattern stays over the field.
             let sign = if (i / 2).is_multiple_of(2) { 1.0 } else { -1.0 };
-            let bank = rng.range(30.0, 45.0).to_radians();
+            let bank = rng.uniform(30.0, 45.0).to_radians();
             let turns = if i % 3 == 1 { 2.5 } else { 1.5 };
             let omega = G * bank.tan() * PLANE_ALPHA0.cos() / speed;
             legs.push(PlaneLeg {
@@ -856,7 +856,7 @@ impl Plane {
         }
     }
 
-    fn advance(&mut self, dt: f64, rng: &mut Rng) -> Truth {
+    fn advance(&mut self, dt: f64, rng: &mut Xoshiro256) -> Truth {
         while self.idx + 1 < self.legs.len() && self.t >= self.legs[self.idx + 1].t0 {
             self.idx += 1;
         }
@@ -917,7 +917,7 @@ impl Plane {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::rng::Stream;
+    use crate::sim::stream::Stream;
 
     fn integrate_track(track: Track, n: usize) -> (f64, f64, f64) {
         let l = track.length();
@@ -952,7 +952,7 @@ mod tests {
 
     #[test]
     fn copter_mission_fits_its_cycle() {
-        let mut rng = Rng::new(1, Stream::Params);
+        let mut rng = Stream::Params.rng(1);
         let p = CopterParams {
             cycle_s: 600.0,
             survey_heading_rad: 0.5,
