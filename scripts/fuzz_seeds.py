@@ -5,7 +5,7 @@ The seeds are not committed (fuzz/corpus/ is ignored): this script makes them
 on any checkout, and .ci/run calls it before fuzzing. Each tlog seed is a run
 of whole records (a few kB) from one bundled log, taken at a few places; the
 core seeds are the same runs behind the core harness's 2-byte big-endian
-length prefix (see tests/harness/mod.rs); the config seeds are the shipped
+length prefix (see tests/it/harness.rs); the config seeds are the shipped
 TOML files.
 """
 import pathlib

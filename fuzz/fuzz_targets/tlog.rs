@@ -1,7 +1,7 @@
 #![no_main]
-//! See `tests/harness/mod.rs`: the regression test runs the same function.
+//! See `tests/it/harness.rs`: the regression test runs the same function.
 
-#[path = "../../tests/harness/mod.rs"]
+#[path = "../../tests/it/harness.rs"]
 mod harness;
 
 libfuzzer_sys::fuzz_target!(|data: &[u8]| harness::tlog(data));

@@ -1,7 +1,7 @@
 //! A simulated log played through the bridge core, with what it sent and
 //! the truth (shared by the integration tests that score sent headings).
 
-#![allow(dead_code)] // each test crate uses its own part
+#![allow(dead_code)] // each test module uses its own part
 
 use magbridge::config::Config;
 use magbridge::core::bridge::{Bridge, Counters, Event, Observer};

@@ -2,7 +2,7 @@
 //! sent inflates, output stops while the field is far off, and resumes
 //! after; no heading sent in or near the anomaly is off by more than 3σ.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 

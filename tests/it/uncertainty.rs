@@ -9,7 +9,7 @@
 //! below guard that level, they are not the target (README, Accuracy:
 //! Uncertainty).
 
-mod common;
+use crate::common;
 
 use magbridge::config::Config;
 use magbridge::sim::{Scenario, SimOptions};

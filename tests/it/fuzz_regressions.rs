@@ -1,9 +1,9 @@
 //! Every input a fuzz target ever crashed or hung on, kept in
 //! `fuzz/regressions/<target>/`, through the same harness function the
-//! target runs (`tests/harness/mod.rs`): a normal test, so each fixed bug
+//! target runs (`tests/it/harness.rs`): a normal test, so each fixed bug
 //! stays fixed on stable Rust without the fuzz toolchain.
 
-mod harness;
+use crate::harness;
 
 use std::path::Path;
 

@@ -1,5 +1,5 @@
 //! The fuzz harnesses, shared by the cargo-fuzz targets (`fuzz/fuzz_targets/`,
-//! which include this file by path) and by `tests/fuzz_regressions.rs`, which
+//! which include this file by path) and by `tests/it/fuzz_regressions.rs`, which
 //! runs every saved crash input through the same function in a normal
 //! `cargo test`. Each function panics exactly when it finds a bug: a panic
 //! inside the library, or an invariant of what it returned broken.

@@ -1,0 +1,19 @@
+//! The integration tests, one crate so the MAVLink dialect links once: a
+//! module per area; `common` (a simulated log played through the core) and
+//! `harness` (the fuzz targets' bodies, also built by `fuzz/`) are shared.
+
+mod anomaly;
+mod bad_input;
+mod common;
+mod disk_faults;
+mod fuzz_regressions;
+mod harness;
+mod link_security;
+mod live;
+mod models;
+mod persistence;
+mod poisoning;
+mod replay;
+mod soak;
+mod tlog_reader;
+mod uncertainty;
