@@ -4,6 +4,7 @@
 
 mod anomaly;
 mod bad_input;
+mod architecture;
 mod common;
 mod disk_faults;
 mod fuzz_regressions;
