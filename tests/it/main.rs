@@ -3,8 +3,8 @@
 //! `harness` (the fuzz targets' bodies, also built by `fuzz/`) are shared.
 
 mod anomaly;
-mod bad_input;
 mod architecture;
+mod bad_input;
 mod common;
 mod disk_faults;
 mod fuzz_regressions;
