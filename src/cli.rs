@@ -76,6 +76,18 @@ pub enum Command {
         /// A local field disturbance peaking at MG milligauss (north-east, 45° up).
         #[arg(long = "anomaly", value_name = "START:END:MG", value_parser = sim::Anomaly::parse)]
         anomalies: Vec<sim::Anomaly>,
+        /// What makes ATTITUDE: `simple` (truth plus small errors) or `ekf3`
+        /// (a model of ArduPilot's EKF3: compass error by manoeuvre, roll and
+        /// pitch drift without GPS, a wandering gyro bias).
+        #[arg(long, default_value = "simple")]
+        autopilot: sim::AutopilotKind,
+        /// Compass sample rate, Hz (ArduPilot: 10); absent: a fresh field in every RAW_IMU.
+        #[arg(long)]
+        mag_rate_hz: Option<f64>,
+        /// How much older the field in RAW_IMU is than its time_usec, ms (with --mag-rate-hz;
+        /// ArduPilot SITL: about 100).
+        #[arg(long, default_value_t = 0.0)]
+        mag_delay_ms: f64,
         #[arg(long)]
         out: PathBuf,
     },
@@ -136,7 +148,7 @@ fn demo() -> anyhow::Result<()> {
         seconds: None,
         seed: 1,
         outages: vec![DEMO_OUTAGE],
-        anomalies: Vec::new(),
+        ..Default::default()
     };
     let records = sim::records(&opts).map_err(|e| anyhow!("simulator: {e}"))?;
     let mut cfg = Config::embedded();
@@ -250,25 +262,11 @@ fn demo_summary(r: &crate::sim::standin::StandinReport, s: &crate::live::RunSumm
     o
 }
 
-fn simulate(
-    scenario: Scenario,
-    seconds: Option<f64>,
-    seed: u64,
-    outages: Vec<(f64, f64)>,
-    anomalies: Vec<sim::Anomaly>,
-    out: &Path,
-) -> anyhow::Result<sim::SimSummary> {
-    let opts = SimOptions {
-        scenario,
-        seconds,
-        seed,
-        outages,
-        anomalies,
-    };
+fn simulate(opts: &SimOptions, out: &Path) -> anyhow::Result<sim::SimSummary> {
     let tmp = out.with_extension("tlog.partial");
     let file = File::create(&tmp).with_context(|| tmp.display().to_string())?;
     let mut w = TlogWriter::new(BufWriter::new(file));
-    let summary = sim::simulate(&opts, &mut w).map_err(|e| anyhow!("{}: {e}", out.display()))?;
+    let summary = sim::simulate(opts, &mut w).map_err(|e| anyhow!("{}: {e}", out.display()))?;
     w.finish()
         .and_then(|f| f.into_inner().map_err(|e| e.into_error()))
         .and_then(|f| f.sync_all())
@@ -337,9 +335,23 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             seed,
             outages,
             anomalies,
+            autopilot,
+            mag_rate_hz,
+            mag_delay_ms,
             out,
         } => {
-            let s = simulate(scenario, seconds, seed, outages, anomalies, &out)?;
+            let opts = SimOptions {
+                scenario,
+                seconds,
+                seed,
+                outages,
+                anomalies,
+                autopilot,
+                ekf3: None,
+                mag_rate_hz,
+                mag_delay_ms,
+            };
+            let s = simulate(&opts, &out)?;
             println!("{}: {}", out.display(), serde_json::to_string(&s)?);
             Ok(())
         }

@@ -21,11 +21,22 @@
 //! the first record, compared against each GPS record's own timestamp: a
 //! GPS_RAW_INT record has fix_type 1 exactly when its timestamp lies in
 //! `[start, end)` of a window, and 3 otherwise.
+//!
+//! Realism that is off unless asked for (so logs made before stay as they
+//! were): [`SimOptions::autopilot`] = [`AutopilotKind::Ekf3`] makes ATTITUDE
+//! come from an EKF3-like model ([`autopilot`]) that consumes what a
+//! companion sends back, with a gyro whose bias wanders; `mag_rate_hz` and
+//! `mag_delay_ms` give the magnetometer its own clock, slower than RAW_IMU
+//! and late behind its `time_usec`. [`Simulator`] is the run stepped tick by
+//! tick, taking messages back; [`closed_loop`] drives the real core with it.
 
+pub mod autopilot;
+pub mod closed_loop;
 mod kinematics;
 mod magnetometer;
 mod scenario;
 pub mod standin;
+mod stepper;
 mod stream;
 mod telemetry;
 mod vehicles;
@@ -36,8 +47,6 @@ mod tests;
 use std::collections::BTreeMap;
 use std::io::Write;
 
-use mavlink::dialects::ardupilotmega::MavMessage;
-use mavlink::{MavHeader, MavlinkVersion};
 use nalgebra::Vector3;
 use world_magnetic_model::time::{Date, Month};
 use world_magnetic_model::uom::si::angle::{degree, radian};
@@ -47,15 +56,13 @@ use world_magnetic_model::uom::si::magnetic_flux_density::nanotesla;
 use world_magnetic_model::GeomagneticField;
 
 pub use scenario::{ParseScenarioError, Scenario};
+pub use stepper::{SimNow, Simulator, MAX_MAG_DELAY_MS, MAX_MAG_RATE_HZ};
 
-use crate::estimator::angle;
-use crate::estimator::rng::Xoshiro256;
 use crate::tlog::{Frame, TlogWriter};
-use kinematics::{tilt_compensated_heading, Geodetic};
-use magnetometer::{Field, MagModel};
+use autopilot::Ekf3Params;
+use magnetometer::Field;
 use scenario::ScenarioSpec;
-use stream::Stream;
-use telemetry::{AttitudeEstimator, Battery, EkfPosition, GpsReceiver, Imu, DT, TICK_HZ, TICK_US};
+use telemetry::TICK_HZ;
 
 /// Longest run accepted, s.
 pub const MAX_SECONDS: f64 = 86_400.0;
@@ -71,6 +78,73 @@ pub struct SimOptions {
     pub outages: Vec<(f64, f64)>,
     /// Local field disturbances (a steel bridge, another vehicle).
     pub anomalies: Vec<Anomaly>,
+    /// What makes ATTITUDE (and consumes headings sent back).
+    pub autopilot: AutopilotKind,
+    /// ArduPilot's parameters for [`AutopilotKind::Ekf3`]; `None`: the
+    /// vehicle's defaults ([`Ekf3Params::rover`] or [`Ekf3Params::copter`]).
+    pub ekf3: Option<Ekf3Params>,
+    /// Compass sample rate, Hz; `None`: a fresh field in every RAW_IMU.
+    pub mag_rate_hz: Option<f64>,
+    /// How much older the field in RAW_IMU is than its `time_usec`, ms
+    /// (with `mag_rate_hz` only).
+    pub mag_delay_ms: f64,
+}
+
+/// ArduPilot's compass rate and the lag measured in SITL's RAW_IMU.
+pub const ARDUPILOT_MAG_RATE_HZ: f64 = 10.0;
+pub const ARDUPILOT_MAG_DELAY_MS: f64 = 100.0;
+
+impl Default for SimOptions {
+    fn default() -> Self {
+        SimOptions {
+            scenario: Scenario::CarLoop,
+            seconds: None,
+            seed: 1,
+            outages: Vec::new(),
+            anomalies: Vec::new(),
+            autopilot: AutopilotKind::Simple,
+            ekf3: None,
+            mag_rate_hz: None,
+            mag_delay_ms: 0.0,
+        }
+    }
+}
+
+impl SimOptions {
+    /// The same run as ArduPilot would make it: the EKF3 model's ATTITUDE,
+    /// and the compass at 10 Hz, 100 ms behind RAW_IMU's time.
+    pub fn ardupilot_like(mut self) -> Self {
+        self.autopilot = AutopilotKind::Ekf3;
+        self.mag_rate_hz = Some(ARDUPILOT_MAG_RATE_HZ);
+        self.mag_delay_ms = ARDUPILOT_MAG_DELAY_MS;
+        self
+    }
+}
+
+/// Which autopilot the simulator plays.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AutopilotKind {
+    /// ATTITUDE is the truth plus small slow errors and, without GPS, a
+    /// gyro-like yaw drift; whatever is sent back changes nothing.
+    #[default]
+    Simple,
+    /// [`autopilot::Ekf3Yaw`]: the compass's error as far as manoeuvring
+    /// leaves it, roll and pitch drift without GPS, source sets, VPE fusion
+    /// and its gate, VisOdom health and arming.
+    Ekf3,
+}
+
+impl std::str::FromStr for AutopilotKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "simple" => Ok(AutopilotKind::Simple),
+            "ekf3" => Ok(AutopilotKind::Ekf3),
+            _ => Err(format!("{s:?}: expected ekf3 or simple")),
+        }
+    }
 }
 
 /// A local disturbance of the Earth's field: an extra field vector, fixed in
@@ -220,6 +294,12 @@ pub enum SimError {
         end: f64,
         reason: &'static str,
     },
+    #[error(
+        "mag_rate_hz = {0}: must be a finite number of Hz above 0 and at most {MAX_MAG_RATE_HZ}"
+    )]
+    InvalidMagRate(f64),
+    #[error("mag_delay_ms = {0}: must be between 0 and {MAX_MAG_DELAY_MS} ms")]
+    InvalidMagDelay(f64),
     #[error("anomalies[{index}] = {start}:{end}:{strength_mgauss}: {reason}")]
     InvalidAnomaly {
         index: usize,
@@ -294,6 +374,14 @@ fn validate(opts: &SimOptions) -> Result<f64, SimError> {
             return Err(bad("end must be after start"));
         }
     }
+    if let Some(hz) = opts.mag_rate_hz {
+        if !(hz.is_finite() && hz > 0.0 && hz <= MAX_MAG_RATE_HZ) {
+            return Err(SimError::InvalidMagRate(hz));
+        }
+    }
+    if !(0.0..=MAX_MAG_DELAY_MS).contains(&opts.mag_delay_ms) {
+        return Err(SimError::InvalidMagDelay(opts.mag_delay_ms));
+    }
     for (index, a) in opts.anomalies.iter().enumerate() {
         a.check().map_err(|reason| SimError::InvalidAnomaly {
             index,
@@ -365,48 +453,6 @@ impl Schedule {
     }
 }
 
-/// Writes records with their timestamps and sequence numbers, and counts.
-struct Recorder<'a, W: Write> {
-    out: &'a mut TlogWriter<W>,
-    start_us: u64,
-    last_us: Option<u64>,
-    seq: u8,
-    bytes: u64,
-    records: u64,
-    counts: BTreeMap<String, u64>,
-    jitter: Xoshiro256,
-}
-
-impl<W: Write> Recorder<'_, W> {
-    /// The timestamp the next record will carry: start + sim time + a small
-    /// non-negative delay (none for the very first record), never earlier
-    /// than the previous one.
-    fn stamp(&mut self, tick: u64) -> u64 {
-        let delay = (self.jitter.next_f64() * 1200.0) as u64;
-        let nominal = self.start_us + tick * TICK_US;
-        match self.last_us {
-            None => nominal,
-            Some(last) => last.max(nominal + delay),
-        }
-    }
-
-    fn write(&mut self, time_us: u64, name: &str, msg: &MavMessage) -> Result<(), SimError> {
-        let header = MavHeader {
-            system_id: 1,
-            component_id: 1,
-            sequence: self.seq,
-        };
-        let frame = Frame::encode(MavlinkVersion::V2, header, msg);
-        self.out.write_frame(time_us, &frame)?;
-        self.seq = self.seq.wrapping_add(1);
-        self.last_us = Some(time_us);
-        self.bytes += 8 + frame.as_bytes().len() as u64;
-        self.records += 1;
-        *self.counts.entry(name.to_string()).or_insert(0) += 1;
-        Ok(())
-    }
-}
-
 /// Running mean, RMS and max of an angle error in degrees.
 #[derive(Debug, Default, Clone, Copy)]
 struct ErrStats {
@@ -456,215 +502,12 @@ fn run<W: Write>(
     perfect_mag: bool,
     out: &mut TlogWriter<W>,
 ) -> Result<SimSummary, SimError> {
-    let seconds = validate(opts)?;
-    let scenario = opts.scenario;
-    let spec = scenario.spec();
-    let (date, start_us) = start_unix_us(&spec)?;
-    let field = field(&spec, date)?;
-    let geo = Geodetic::new(spec.lat_deg, spec.lon_deg, spec.alt_msl_m);
-
-    let seed = opts.seed;
-    let mut params_rng = Stream::Params.rng(seed);
-    let mut mission_rng = Stream::Mission.rng(seed);
-    let mut traj_rng = Stream::Trajectory.rng(seed);
-    let mut mag_rng = Stream::Mag.rng(seed);
-    let mut imu_rng = Stream::Imu.rng(seed);
-    let mut att_rng = Stream::Attitude.rng(seed);
-    let mut gps_rng = Stream::Gps.rng(seed);
-    let mut outage_rng = Stream::Outage.rng(seed);
-    let mut power_rng = Stream::Power.rng(seed);
-
-    let mut mag = if perfect_mag {
-        MagModel::perfect(DT)
-    } else {
-        MagModel::draw(&spec.mag, &field, DT, &mut params_rng)
-    };
-    let imu = Imu::draw(&spec.imu, &mut params_rng);
-    let mut vehicle = scenario.vehicle(seconds, DT, &mut mission_rng);
-    let mut att_est = AttitudeEstimator::new(DT, &mut att_rng);
-    let mut ekf = EkfPosition::new(DT, &mut gps_rng);
-    let mut gps = GpsReceiver::new(DT, &mut gps_rng);
-    let mut battery = Battery::new(spec.battery);
-
-    let r = spec.rates;
-    let hb = Schedule::new(r.heartbeat, 0);
-    let sys = Schedule::new(r.sys_status, 7);
-    let gps_s = Schedule::new(r.gps_raw_int, 3);
-    let gpi = Schedule::new(r.global_position_int, 4);
-    let att = Schedule::new(r.attitude, 1);
-    let imu_s = Schedule::new(r.raw_imu, 2);
-
-    let outage_us: Vec<(u64, u64)> = opts
-        .outages
-        .iter()
-        .map(|&(a, b)| ((a * 1e6).round() as u64, (b * 1e6).round() as u64))
-        .collect();
-    let boot0_us = (spec.boot_offset_s * 1e6).round() as u64;
-    let records_before = out.records();
-    let mut rec = Recorder {
-        out,
-        start_us,
-        last_us: None,
-        seq: 0,
-        bytes: 0,
-        records: 0,
-        counts: BTreeMap::new(),
-        jitter: Stream::Jitter.rng(seed),
-    };
-
-    let ticks = (seconds * f64::from(TICK_HZ)).round().max(1.0) as u64;
-    let mut raw_err = ErrStats::default();
-    let mut att_err = ErrStats::default();
-    let mut sectors = [0u64; 12];
-    let mut moving_samples = 0u64;
-    let mut distance = 0.0;
-    let mut current_range: Option<[f64; 2]> = None;
-    let mut no_fix = 0u64;
-    let decl = field.declination_rad;
-
-    for tick in 0..ticks {
-        let truth = vehicle.advance(DT, &mut traj_rng);
-        let t_s = truth.t_s;
-        let out_now = in_windows(&opts.outages, t_s);
-        mag.step_drift(&mut mag_rng);
-        att_est.step(DT, out_now, &mut att_rng, &mut outage_rng);
-        ekf.step(DT, out_now, &mut gps_rng, &mut outage_rng);
-        gps.step(&mut gps_rng);
-        battery.step(truth.current_a, DT);
-        distance += truth.vel_ned_m_s.norm() * DT;
-        if battery.has_current() {
-            let c = truth.current_a;
-            current_range = Some(match current_range {
-                None => [c, c],
-                Some([lo, hi]) => [lo.min(c), hi.max(c)],
-            });
-        }
-        let boot_us = boot0_us + tick * TICK_US;
-        let boot_ms = u32::try_from(boot_us / 1000).unwrap_or(u32::MAX);
-
-        if hb.due(tick) {
-            let ts = rec.stamp(tick);
-            let msg = MavMessage::HEARTBEAT(telemetry::heartbeat(spec.mav_type, &truth));
-            rec.write(ts, "HEARTBEAT", &msg)?;
-        }
-        if sys.due(tick) {
-            let ts = rec.stamp(tick);
-            let measured = truth.current_a + 0.1 * power_rng.normal();
-            let load = 180 + (power_rng.next_f64() * 120.0) as u16;
-            let msg =
-                MavMessage::SYS_STATUS(telemetry::sys_status(&battery, measured, out_now, load));
-            rec.write(ts, "SYS_STATUS", &msg)?;
-        }
-        if gps_s.due(tick) {
-            let ts = rec.stamp(tick);
-            let rel = ts - start_us;
-            let fixless = outage_us.iter().any(|&(a, b)| rel >= a && rel < b);
-            no_fix += u64::from(fixless);
-            let data = gps.message(
-                &truth,
-                &geo,
-                spec.geoid_m,
-                boot_us,
-                t_s,
-                fixless,
-                &mut gps_rng,
-            );
-            rec.write(ts, "GPS_RAW_INT", &MavMessage::GPS_RAW_INT(data))?;
-        }
-        if gpi.due(tick) {
-            let ts = rec.stamp(tick);
-            let yaw_est = truth.euler_rad[2] + att_est.errors()[2];
-            let data = ekf.message(&truth, &geo, boot_ms, yaw_est);
-            rec.write(
-                ts,
-                "GLOBAL_POSITION_INT",
-                &MavMessage::GLOBAL_POSITION_INT(data),
-            )?;
-        }
-        if att.due(tick) {
-            let ts = rec.stamp(tick);
-            let data = telemetry::attitude(&truth, att_est.errors(), boot_ms, &mut att_rng);
-            att_err.add(angle::diff(f64::from(data.yaw), truth.yaw()).to_degrees());
-            rec.write(ts, "ATTITUDE", &MavMessage::ATTITUDE(data))?;
-            let ts = rec.stamp(tick);
-            let data = telemetry::simstate(&truth, &geo);
-            rec.write(ts, "SIMSTATE", &MavMessage::SIMSTATE(data))?;
-        }
-        if imu_s.due(tick) {
-            let ts = rec.stamp(tick);
-            let (acc, gyro) = imu.measure(&truth, &mut imu_rng);
-            let extra: Vector3<f64> = opts.anomalies.iter().map(|a| a.field_ned_mg(t_s)).sum();
-            let b_body =
-                kinematics::body_to_ned(truth.euler_rad).transpose() * (field.ned_mg + extra);
-            let m = mag.measure(b_body, truth.current_a, &mut mag_rng);
-            let mq = [
-                telemetry::to_i16(m.x),
-                telemetry::to_i16(m.y),
-                telemetry::to_i16(m.z),
-            ];
-            let mf = Vector3::new(f64::from(mq[0]), f64::from(mq[1]), f64::from(mq[2]));
-            let [roll, pitch, _] = truth.euler_rad;
-            let heading = tilt_compensated_heading(mf, roll, pitch) + decl;
-            raw_err.add(angle::diff(heading, truth.yaw()).to_degrees());
-            if truth.ground_speed() > 1.0 || truth.body_rates().z.abs() > 0.2 {
-                moving_samples += 1;
-                sectors[angle::sector(truth.yaw(), 12)] += 1;
-            }
-            // IMU warm-up: 38 °C at boot towards 46 °C.
-            let temp_c = 46.0 - 8.0 * (-(boot_us as f64) * 1e-6 / 300.0).exp();
-            let data =
-                telemetry::raw_imu(boot_us, acc, gyro, mq, telemetry::to_i16(temp_c * 100.0));
-            rec.write(ts, "RAW_IMU", &MavMessage::RAW_IMU(data))?;
+    let mut sim = Simulator::build(opts, perfect_mag)?;
+    let mut batch = Vec::new();
+    while sim.step(&mut batch) {
+        for (t, frame) in batch.drain(..) {
+            out.write_frame(t, &frame)?;
         }
     }
-
-    let covered = sectors
-        .iter()
-        .filter(|&&n| moving_samples > 0 && n as f64 >= 0.02 * moving_samples as f64)
-        .count() as u32;
-    let s = mag.s;
-    let summary = SimSummary {
-        scenario,
-        seed,
-        records: rec.out.records() - records_before,
-        bytes: rec.bytes,
-        duration_s: ticks as f64 / f64::from(TICK_HZ),
-        start_unix_us: start_us,
-        boot_offset_ms: boot0_us / 1000,
-        messages: rec.counts,
-        laps: vehicle.progress(),
-        distance_m: distance,
-        heading_sectors_covered: covered,
-        raw_error_rms_deg: raw_err.rms(),
-        raw_error_max_deg: raw_err.max,
-        raw_error_mean_deg: raw_err.mean(),
-        attitude_yaw_error_rms_deg: att_err.rms(),
-        attitude_yaw_error_max_deg: att_err.max,
-        lat_deg: spec.lat_deg,
-        lon_deg: spec.lon_deg,
-        alt_msl_m: spec.alt_msl_m,
-        declination_deg: field.declination_rad.to_degrees(),
-        inclination_deg: field.inclination_rad.to_degrees(),
-        field_ned_mgauss: to_array(field.ned_mg),
-        hard_iron_mgauss: to_array(mag.hard_mg),
-        soft_iron: [
-            [s[(0, 0)], s[(0, 1)], s[(0, 2)]],
-            [s[(1, 0)], s[(1, 1)], s[(1, 2)]],
-            [s[(2, 0)], s[(2, 1)], s[(2, 2)]],
-        ],
-        mount_error_deg: mag.mount_deg,
-        current_mgauss_per_a: to_array(mag.current_mg_per_a),
-        mag_noise_mgauss: mag.noise_mg,
-        mag_drift_sigma_mgauss: mag.drift_sigma_mg,
-        mag_drift_max_mgauss: mag.drift_max_mg,
-        sweep_error_peak_deg: mag.sweep_peak_deg,
-        sweep_error_rms_deg: mag.sweep_rms_deg,
-        gyro_bias_mrad_s: to_array(imu.gyro_bias_mrad_s),
-        accel_bias_mg: to_array(imu.accel_bias_mg),
-        current_a_range: current_range,
-        outages: opts.outages.clone(),
-        anomalies: opts.anomalies.clone(),
-        gps_no_fix_records: no_fix,
-    };
-    Ok(summary)
+    Ok(sim.summary())
 }

@@ -48,6 +48,14 @@ impl Scenario {
         }
     }
 
+    /// The EKF3 model's parameters for this vehicle.
+    pub fn ekf3_params(self) -> super::autopilot::Ekf3Params {
+        match self {
+            Scenario::CopterSurvey => super::autopilot::Ekf3Params::copter(),
+            _ => super::autopilot::Ekf3Params::rover(),
+        }
+    }
+
     /// Duration when [`super::SimOptions::seconds`] is `None`, s.
     pub fn default_seconds(self) -> f64 {
         600.0
