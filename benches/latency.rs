@@ -32,6 +32,7 @@ fn simulated(seconds: f64, seed: u64) -> Vec<(u64, Frame)> {
         seed,
         outages: Vec::new(),
         anomalies: Vec::new(),
+        ..Default::default()
     };
     let mut w = TlogWriter::new(Vec::new());
     if let Err(e) = sim::simulate(&opts, &mut w) {

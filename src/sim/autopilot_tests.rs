@@ -720,6 +720,7 @@ fn given_odometry_with_quality_minus_1_when_armed_on_set_2_then_it_keeps_visodom
     assert_eq!(sim.ekf.on_arm_request(), Ok(()));
     sim.ekf.on_set_source_set(2.0);
     let before = sim.ekf.status().yaw_resets;
+    let yaw_before = sim.ekf.attitude().yaw_rad;
     for _ in 0..100 {
         sim.ekf
             .on_odometry(&odometry(sim.t, ODOMETRY_FRAME_ID, -1, 1.0));
@@ -730,7 +731,9 @@ fn given_odometry_with_quality_minus_1_when_armed_on_set_2_then_it_keeps_visodom
     assert_eq!(st.vpe_counts.below_quality_min, 101);
     assert_eq!((st.vpe_counts.fused, st.vpe_counts.aligned), (0, 0));
     assert_eq!(st.yaw_resets, before);
-    assert!(diff(sim.ekf.attitude().yaw_rad, sim.true_yaw()).abs() < deg(2.0));
+    assert!(st.yaw_reset_pending);
+    // 2 s on the gyro alone, 1 rad asked for: the yaw has not moved towards it.
+    assert!(diff(sim.ekf.attitude().yaw_rad, yaw_before).abs() < deg(0.5));
 }
 
 #[test]

@@ -28,6 +28,14 @@ pub enum Scenario {
     CopterSurvey,
     /// A fixed-wing at the SITL home: banked orbits (30–45°) and straight legs.
     PlaneOrbit,
+    /// A rover at the SITL home (inclination −66°) driving S-curves and
+    /// loops at about 3 m/s, turn rates up to 87°/s: hard manoeuvring, which
+    /// is what lets EKF3 see most of its compass's error. Raw heading error
+    /// ≈ 10° RMS.
+    RoverCourse,
+    /// The same rover and compass, driven gently: slow S-curves and steady
+    /// turns, ≤ 20°/s. EKF3's yaw keeps most of the compass's error.
+    RoverGentle,
 }
 
 impl Scenario {
@@ -38,6 +46,10 @@ impl Scenario {
         Scenario::PlaneOrbit,
     ];
 
+    /// The courses made for the autopilot model (kept out of [`Self::ALL`],
+    /// whose logs the bundled fixtures and their figures are made of).
+    pub const COURSES: [Scenario; 2] = [Scenario::RoverCourse, Scenario::RoverGentle];
+
     /// The name used on the command line and in reports.
     pub fn name(self) -> &'static str {
         match self {
@@ -45,6 +57,8 @@ impl Scenario {
             Scenario::Figure8 => "figure8",
             Scenario::CopterSurvey => "copter-survey",
             Scenario::PlaneOrbit => "plane-orbit",
+            Scenario::RoverCourse => "rover-course",
+            Scenario::RoverGentle => "rover-gentle",
         }
     }
 
@@ -70,7 +84,7 @@ impl fmt::Display for Scenario {
 
 /// A scenario name that is not one of [`Scenario::ALL`].
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown scenario `{name}`: expected one of car-loop, figure8, copter-survey, plane-orbit")]
+#[error("unknown scenario `{name}`: expected one of car-loop, figure8, copter-survey, plane-orbit, rover-course, rover-gentle")]
 pub struct ParseScenarioError {
     pub name: String,
 }
@@ -81,6 +95,7 @@ impl FromStr for Scenario {
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         Scenario::ALL
             .into_iter()
+            .chain(Scenario::COURSES)
             .find(|sc| sc.name() == s)
             .ok_or_else(|| ParseScenarioError {
                 name: s.to_string(),
@@ -280,6 +295,49 @@ impl Scenario {
                     internal_ohm: 0.012,
                 }),
             },
+            Scenario::RoverCourse | Scenario::RoverGentle => ScenarioSpec {
+                lat_deg: -35.3632,
+                lon_deg: 149.1652,
+                alt_msl_m: 584.0,
+                geoid_m: 20.0,
+                start: (2025, 6, 1, 8 * 3600),
+                boot_offset_s: 52.4,
+                mav_type: MavType::MAV_TYPE_GROUND_ROVER,
+                rates: Rates {
+                    heartbeat: 1,
+                    sys_status: 1,
+                    gps_raw_int: 5,
+                    global_position_int: 5,
+                    attitude: 10,
+                    raw_imu: 20,
+                },
+                // Hard and soft iron after boot, as in the SITL runs: ≈ 10°
+                // RMS, 20–25° peak.
+                mag: MagRanges {
+                    hard_xy_mg: (20.0, 70.0),
+                    hard_z_mg: (30.0, 100.0),
+                    soft_diag: 0.06,
+                    soft_xy: 0.03,
+                    soft_z: (0.0, 0.02),
+                    nonortho: 0.005,
+                    mount_yaw_deg: (1.0, 3.0),
+                    mount_tilt_deg: 0.3,
+                    current_mg_per_a: (0.0, 0.0),
+                    nominal_current_a: 0.0,
+                    noise_heading_deg: 0.3,
+                    drift_sigma_mg: 1.5,
+                    drift_tau_s: 300.0,
+                    target: ErrorTarget::RmsDeg(9.5, 11.5),
+                    max_rms_to_peak: 1.0,
+                },
+                imu: ImuSpec {
+                    gyro_noise_mrad_s: 1.2,
+                    gyro_bias_mrad_s: 0.8,
+                    accel_noise_mg: 15.0,
+                    accel_bias_mg: 8.0,
+                },
+                battery: None,
+            },
             Scenario::PlaneOrbit => ScenarioSpec {
                 lat_deg: -35.3632,
                 lon_deg: 149.1652,
@@ -374,6 +432,45 @@ impl Scenario {
                     rng,
                 )))
             }
+            Scenario::RoverCourse => Vehicle::Ground(Box::new(GroundVehicle::new(GroundParams {
+                // 87°/s at the S-curves' peaks (0.5 /m at 3.0 m/s), 46°/s in
+                // the loops.
+                track: Track::Course {
+                    s_wave_m: 18.0,
+                    s_curvature: 0.5,
+                    s_waves: 3,
+                    loop_m: 56.5,
+                    loop_turn_rad: deg(405.0),
+                },
+                course0_rad: rng.uniform(0.0, TAU),
+                start_delay_s: 5.0,
+                cruise_m_s: 3.5,
+                turn_slowdown_m_s: 0.5,
+                roll_per_lat_acc: deg(0.8),
+                pitch_per_long_acc: deg(0.4),
+                road_roll_rad: deg(0.25),
+                road_pitch_rad: deg(0.2),
+                road_hz: 2.0,
+            }))),
+            Scenario::RoverGentle => Vehicle::Ground(Box::new(GroundVehicle::new(GroundParams {
+                // 16°/s in the S-curves, 17°/s in the steady turns.
+                track: Track::Course {
+                    s_wave_m: 72.0,
+                    s_curvature: 0.093,
+                    s_waves: 2,
+                    loop_m: 141.0,
+                    loop_turn_rad: deg(405.0),
+                },
+                course0_rad: rng.uniform(0.0, TAU),
+                start_delay_s: 5.0,
+                cruise_m_s: 3.0,
+                turn_slowdown_m_s: 0.1,
+                roll_per_lat_acc: deg(0.8),
+                pitch_per_long_acc: deg(0.4),
+                road_roll_rad: deg(0.25),
+                road_pitch_rad: deg(0.2),
+                road_hz: 2.0,
+            }))),
             Scenario::PlaneOrbit => Vehicle::Plane(Box::new(Plane::new(
                 PlaneParams {
                     course0_rad: rng.uniform(0.0, TAU),

@@ -1,10 +1,14 @@
 //! Tests of the simulator: parse what it wrote and check it against the truth.
 
-use mavlink::dialects::ardupilotmega::{GpsFixType, MavAutopilot, MavType};
-use mavlink::Message;
+use mavlink::dialects::ardupilotmega::{GpsFixType, MavAutopilot, MavMessage, MavType};
+use mavlink::{MavHeader, Message};
 use nalgebra::{Rotation3, UnitQuaternion};
 
+use super::kinematics::tilt_compensated_heading;
+use super::stream::Stream;
+use super::telemetry::DT;
 use super::*;
+use crate::estimator::angle;
 use crate::tlog::STX_V2;
 
 fn opts(scenario: Scenario, seconds: Option<f64>, seed: u64) -> SimOptions {
@@ -12,8 +16,7 @@ fn opts(scenario: Scenario, seconds: Option<f64>, seed: u64) -> SimOptions {
         scenario,
         seconds,
         seed,
-        outages: Vec::new(),
-        anomalies: Vec::new(),
+        ..Default::default()
     }
 }
 
@@ -167,7 +170,10 @@ fn record_counts_follow_the_rates() {
         });
         let hb = hb.unwrap();
         let want = match sc {
-            Scenario::CarLoop | Scenario::Figure8 => MavType::MAV_TYPE_GROUND_ROVER,
+            Scenario::CarLoop
+            | Scenario::Figure8
+            | Scenario::RoverCourse
+            | Scenario::RoverGentle => MavType::MAV_TYPE_GROUND_ROVER,
             Scenario::CopterSurvey => MavType::MAV_TYPE_QUADROTOR,
             Scenario::PlaneOrbit => MavType::MAV_TYPE_FIXED_WING,
         };

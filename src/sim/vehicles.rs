@@ -107,6 +107,17 @@ pub(crate) enum Track {
     /// with curvature κ0·sin²(2πu/L): zero where the loops meet, and the
     /// loop displacement vanishes, so the eight closes exactly.
     FigureEight { lobe_m: f64 },
+    /// S-curves and loops, not closed: `s_waves` sine periods of curvature
+    /// ±`s_curvature` over `s_wave_m` each, then a loop whose curvature rises
+    /// and falls as sin² and turns `loop_turn_rad` in all. Loops that turn
+    /// past 360° walk the S-curves round the compass, lap after lap.
+    Course {
+        s_wave_m: f64,
+        s_curvature: f64,
+        s_waves: u32,
+        loop_m: f64,
+        loop_turn_rad: f64,
+    },
 }
 
 impl Track {
@@ -118,6 +129,12 @@ impl Track {
                 corner_m,
             } => 2.0 * (long_m + short_m) + 4.0 * corner_m,
             Track::FigureEight { lobe_m } => 2.0 * lobe_m,
+            Track::Course {
+                s_wave_m,
+                s_waves,
+                loop_m,
+                ..
+            } => f64::from(s_waves) * s_wave_m + loop_m,
         }
     }
 
@@ -125,7 +142,20 @@ impl Track {
         match *self {
             Track::RoundedRect { corner_m, .. } => PI / corner_m,
             Track::FigureEight { lobe_m } => 4.0 * PI / lobe_m,
+            Track::Course {
+                s_curvature,
+                loop_m,
+                loop_turn_rad,
+                ..
+            } => s_curvature
+                .abs()
+                .max(Self::loop_peak(loop_m, loop_turn_rad)),
         }
+    }
+
+    /// ∫ κ0·sin²(πu/L) du over [0, L] = κ0·L/2 = the loop's turn.
+    fn loop_peak(loop_m: f64, turn_rad: f64) -> f64 {
+        2.0 * turn_rad.abs() / loop_m
     }
 
     fn curvature(&self, s: f64) -> f64 {
@@ -157,6 +187,22 @@ impl Track {
                     k0 * (TAU * u / lobe_m).sin().powi(2)
                 } else {
                     -k0 * (TAU * (u - lobe_m) / lobe_m).sin().powi(2)
+                }
+            }
+            Track::Course {
+                s_wave_m,
+                s_curvature,
+                s_waves,
+                loop_m,
+                loop_turn_rad,
+            } => {
+                let u = s.rem_euclid(self.length());
+                let s_len = f64::from(s_waves) * s_wave_m;
+                if u < s_len {
+                    s_curvature * (TAU * u / s_wave_m).sin()
+                } else {
+                    let k0 = Self::loop_peak(loop_m, loop_turn_rad) * loop_turn_rad.signum();
+                    k0 * (PI * (u - s_len) / loop_m).sin().powi(2)
                 }
             }
         }

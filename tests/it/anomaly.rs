@@ -26,6 +26,7 @@ fn run(model: &str) -> (Recorder, magbridge::core::bridge::Counters) {
         seed: 4,
         outages: vec![OUTAGE],
         anomalies: vec![ANOMALY],
+        ..Default::default()
     };
     let text = format!("[compensator]\nmodel = \"{model}\"\n");
     let cfg = Config::from_toml_str(&text, Path::new("test.toml")).unwrap();

@@ -26,6 +26,7 @@ fn simulated() -> Vec<(u64, Frame)> {
         seed: 1,
         outages: vec![OUTAGE],
         anomalies: Vec::new(),
+        ..Default::default()
     };
     sim::records(&opts).unwrap()
 }

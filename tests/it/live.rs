@@ -18,6 +18,7 @@ fn simulated(seconds: f64, outages: Vec<(f64, f64)>) -> Vec<(u64, Frame)> {
         seed: 1,
         outages,
         anomalies: Vec::new(),
+        ..Default::default()
     };
     sim::records(&opts).unwrap()
 }

@@ -66,6 +66,7 @@ fn field_calibration_recovers_the_simulators_hard_and_soft_iron() {
         seed: 3,
         outages: vec![],
         anomalies: Vec::new(),
+        ..Default::default()
     };
     let mut w = TlogWriter::new(Vec::new());
     let truth = simulate(&opts, &mut w).unwrap();

@@ -22,6 +22,7 @@ fn simulated(seconds: f64) -> Vec<(u64, Frame)> {
         seed: 1,
         outages: Vec::new(),
         anomalies: Vec::new(),
+        ..Default::default()
     };
     sim::records(&opts).unwrap()
 }

@@ -29,6 +29,7 @@ fn coverage(scenario: Scenario) -> (f64, f64, f64, f64) {
             seed,
             outages: vec![OUTAGE],
             anomalies: vec![],
+            ..Default::default()
         };
         let (rec, _) = common::play(&opts, &Config::default());
         for (log_s, e, sigma) in rec.scored() {

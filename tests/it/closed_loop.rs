@@ -1,0 +1,200 @@
+//! The closed loop with the EKF3-like autopilot model: the simulator's
+//! records through the real core, what the core sends back into the model,
+//! and the autopilot's own yaw scored against the truth.
+//!
+//! Figures: `cargo test --release --test it closed_loop -- --nocapture`.
+
+use magbridge::config::Config;
+use magbridge::estimator::angle;
+use magbridge::replay::report::ErrorStats;
+use magbridge::sim::autopilot::Ekf3Params;
+use magbridge::sim::closed_loop::{self, ClosedLoopOptions, ClosedLoopReport};
+use magbridge::sim::{AutopilotKind, Scenario, SimOptions};
+use mavlink::dialects::ardupilotmega::MavMessage;
+
+/// 10 min with GPS, a 120 s outage, 60 s with GPS back.
+const OUTAGE: (f64, f64) = (600.0, 720.0);
+const SECONDS: f64 = 780.0;
+
+/// The SITL course (S-curves and loops, a 10° compass, inclination −66°)
+/// as ArduPilot would report it, with `VISO_YAW_M_NSE = 0.05`.
+fn rover_course(seed: u64) -> SimOptions {
+    let mut params = Ekf3Params::rover();
+    params.viso_yaw_m_nse = 0.05;
+    SimOptions {
+        scenario: Scenario::RoverCourse,
+        seconds: Some(SECONDS),
+        seed,
+        outages: vec![OUTAGE],
+        ekf3: Some(params),
+        ..SimOptions::default().ardupilot_like()
+    }
+}
+
+fn with_source_switch() -> Config {
+    let mut cfg = Config::embedded();
+    cfg.output.switch_source_set = true;
+    cfg
+}
+
+fn closed(seed: u64) -> ClosedLoopReport {
+    let r = closed_loop::run(
+        &rover_course(seed),
+        Some(&with_source_switch()),
+        &ClosedLoopOptions::default(),
+    )
+    .unwrap();
+    println!("seed {seed}, magbridge:\n{}", r.human());
+    r
+}
+
+fn alone(seed: u64) -> ClosedLoopReport {
+    let r = closed_loop::run(&rover_course(seed), None, &ClosedLoopOptions::default()).unwrap();
+    println!("seed {seed}, the autopilot alone (set 1):\n{}", r.human());
+    r
+}
+
+fn rms(s: &magbridge::replay::report::Summary) -> f64 {
+    s.rms.unwrap_or(f64::NAN)
+}
+
+fn max(s: &magbridge::replay::report::Summary) -> f64 {
+    s.max_abs.unwrap_or(f64::NAN)
+}
+
+#[test]
+fn given_the_rover_course_alone_when_gps_is_lost_on_set_1_then_the_learned_compass_carries_the_yaw_and_arming_is_refused(
+) {
+    let r = alone(1);
+    let out = &r.autopilot_yaw.outage;
+    assert!((0.5..3.5).contains(&rms(out)) && max(out) < 6.0, "{out:?}");
+    assert!(rms(&r.autopilot_yaw.with_gps_last_5_min) < 1.5);
+    assert!(r.armed_at_s.is_none());
+    assert!(r
+        .arming
+        .iter()
+        .all(|a| a.refusal == Some("PreArm: VisOdom: not healthy")));
+    assert_eq!((r.final_source_set, r.yaw_resets), (1, 0));
+}
+
+/// What holds with today's core: the switch to the outage set and back,
+/// the alignment at the switch, fusion, and arming once headings flow.
+#[test]
+fn given_the_rover_course_when_the_core_closes_the_loop_then_the_autopilot_switches_fuses_and_switches_back(
+) {
+    for seed in [1, 2] {
+        let r = closed(seed);
+        let sets: Vec<u8> = r.source_sets.iter().map(|s| s.1).collect();
+        assert_eq!(sets, [2, 1], "{:?}", r.source_sets);
+        assert!(r.source_sets.iter().all(|s| s.2), "acknowledged");
+        let (to2, to1) = (r.source_sets[0].0, r.source_sets[1].0);
+        assert!((OUTAGE.0..OUTAGE.0 + 2.0).contains(&to2), "{to2}");
+        assert!((OUTAGE.1..OUTAGE.1 + 30.0).contains(&to1), "{to1}");
+        assert_eq!((r.vpe.aligned, r.yaw_resets, r.final_source_set), (1, 2, 1));
+        assert!(r.vpe.fused > 1000, "{:?}", r.vpe);
+        assert!(r.armed_at_s.is_some(), "{:?}", r.arming);
+        let out = &r.autopilot_yaw.outage;
+        assert!(rms(out) < 5.0 && max(out) < 10.0, "{out:?}");
+        assert!(rms(&r.autopilot_yaw.after_60_s) < 2.5);
+    }
+}
+
+#[test]
+fn given_the_same_options_when_the_closed_loop_runs_twice_then_the_reports_are_identical() {
+    let a = serde_json::to_string(&closed(3)).unwrap();
+    let b = serde_json::to_string(&closed(3)).unwrap();
+    assert_eq!(a, b);
+}
+
+/// The in-project acceptance of the work on how ArduPilot consumes our
+/// heading: it needs the core to stream a keep-alive from boot, carry the
+/// heading with the gyro in the outage, time the magnetometer and send
+/// notices.
+#[test]
+#[ignore = "fails with today's core (outage 2.07° RMS / 4.43° max on seed 1, arms only at 610 s, no STATUSTEXT): holds once the input- and output-side core changes land"]
+fn given_the_rover_course_when_the_core_closes_the_loop_then_the_autopilot_yaw_is_within_1_deg_rms_through_the_outage(
+) {
+    for seed in [1, 2] {
+        let base = alone(seed);
+        let r = closed(seed);
+        let out = &r.autopilot_yaw.outage;
+        assert!(rms(out) <= 1.0 && max(out) <= 3.0, "{out:?}");
+        assert!(rms(out) < rms(&base.autopilot_yaw.outage) / 3.0 + 0.5);
+        assert!(
+            rms(&r.sent_yaw.outage_last_60_s) <= rms(&r.sent_yaw.outage_first_60_s) + 0.3,
+            "{:?}",
+            r.sent_yaw
+        );
+        assert!(r.armed_at_s.is_some_and(|t| t < 60.0), "{:?}", r.arming);
+        assert!(!r.notices.is_empty());
+        let back = r.source_sets.iter().find(|s| s.1 == 1 && s.0 >= OUTAGE.1);
+        assert!(
+            back.is_some_and(|s| s.0 - OUTAGE.1 <= 15.0),
+            "{:?}",
+            r.source_sets
+        );
+        assert!(rms(&r.sent_yaw.with_gps_last_5_min)
+            .is_nan_or_below(rms(&r.autopilot_yaw.with_gps_last_5_min) + 0.2));
+    }
+}
+
+trait NanOrBelow {
+    fn is_nan_or_below(self, limit: f64) -> bool;
+}
+
+impl NanOrBelow for f64 {
+    /// No heading sent with GPS is no heading worse than the autopilot's.
+    fn is_nan_or_below(self, limit: f64) -> bool {
+        self.is_nan() || self <= limit
+    }
+}
+
+/// ATTITUDE yaw against the truth over the last 5 of 10 minutes with GPS.
+fn attitude_error_with_gps(scenario: Scenario) -> ErrorStats {
+    let opts = SimOptions {
+        scenario,
+        seconds: Some(600.0),
+        seed: 1,
+        autopilot: AutopilotKind::Ekf3,
+        ..SimOptions::default()
+    };
+    let mut s = ErrorStats::default();
+    let mut last = None;
+    for (t_us, frame) in magbridge::sim::records(&opts).unwrap() {
+        match frame.parse() {
+            Ok(MavMessage::ATTITUDE(a)) => last = Some((t_us, f64::from(a.yaw))),
+            Ok(MavMessage::SIMSTATE(t)) => {
+                if let Some((at_us, yaw)) = last.take() {
+                    if at_us >= 300_000_000 + first_us(scenario) {
+                        s.add(angle::diff(yaw, f64::from(t.yaw)));
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    s
+}
+
+fn first_us(scenario: Scenario) -> u64 {
+    let opts = SimOptions {
+        scenario,
+        seconds: Some(0.01),
+        ..SimOptions::default()
+    };
+    magbridge::sim::records(&opts).unwrap()[0].0
+}
+
+#[test]
+fn given_gps_when_driving_gently_then_the_autopilots_yaw_keeps_the_compass_error_and_when_driving_hard_it_does_not(
+) {
+    let gentle = attitude_error_with_gps(Scenario::RoverGentle);
+    let hard = attitude_error_with_gps(Scenario::RoverCourse);
+    println!(
+        "ATTITUDE yaw vs truth with GPS, last 5 min: gentle {:.2}° RMS, hard {:.2}° RMS",
+        gentle.rms_deg(),
+        hard.rms_deg()
+    );
+    assert!(gentle.rms_deg() >= 5.0, "{:?}", gentle.summary());
+    assert!(hard.rms_deg() <= 2.0, "{:?}", hard.summary());
+}
