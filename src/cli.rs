@@ -140,17 +140,22 @@ fn load_config(path: Option<&Path>) -> anyhow::Result<Config> {
 pub const DEMO_OUTAGE: (f64, f64) = (480.0, 560.0);
 pub const DEMO_SPEED: f64 = 40.0;
 
+/// When the demo's pilot first asks the rover to arm, log s.
+pub const DEMO_ARM_AFTER_S: f64 = 30.0;
+
 /// The demo: the simulator plays an ArduPilot rover over loopback UDP, the
-/// real live bridge (`live::run`) talks to it.
+/// real live bridge (`live::run`) talks to it, and what the bridge sends
+/// reaches the simulator's EKF3-like autopilot, whose ATTITUDE is scored.
 fn demo() -> anyhow::Result<()> {
     let opts = SimOptions {
         scenario: Scenario::CarLoop,
         seconds: None,
         seed: 1,
         outages: vec![DEMO_OUTAGE],
+        autopilot: sim::AutopilotKind::Ekf3,
         ..Default::default()
     };
-    let records = sim::records(&opts).map_err(|e| anyhow!("simulator: {e}"))?;
+    let simulator = sim::Simulator::new(&opts).map_err(|e| anyhow!("simulator: {e}"))?;
     let mut cfg = Config::embedded();
     cfg.output.switch_source_set = true;
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -160,16 +165,18 @@ fn demo() -> anyhow::Result<()> {
         .context("cannot start the async runtime")?;
     let sopts = crate::sim::standin::StandinOptions {
         speed: DEMO_SPEED,
+        arm_after_s: Some(DEMO_ARM_AFTER_S),
         ..Default::default()
     };
-    let (report, summary) = rt.block_on(crate::sim::standin::play_to_run(
-        records,
+    let (report, summary) = rt.block_on(crate::sim::standin::play_sim_to_run(
+        simulator,
         cfg,
         &sopts,
         |addr| {
             println!(
-                "magbridge demo: a simulated ArduPilot rover (car loop, 600 s, GPS lost {}–{} s) \
-                 plays over UDP {addr} at {DEMO_SPEED}× real time; `magbridge run` talks to it\n",
+                "magbridge demo: a simulated ArduPilot rover (car loop, 600 s, GPS lost {}–{} s, \
+                 an EKF3-like autopilot) plays over UDP {addr} at {DEMO_SPEED}× real time; \
+                 `magbridge run` talks to it\n",
                 DEMO_OUTAGE.0, DEMO_OUTAGE.1
             )
         },
@@ -222,6 +229,12 @@ fn demo_summary(r: &crate::sim::standin::StandinReport, s: &crate::live::RunSumm
         "                 autopilot's own yaw            {}",
         fmt(&r.autopilot_outage)
     );
+    let _ = writeln!(
+        o,
+        "                   first 60 s / last 60 s       {}  |  {}",
+        fmt(&r.autopilot_outage_first_60_s),
+        fmt(&r.autopilot_outage_last_60_s)
+    );
     // Headings go on until GPS is healthy again (EKF3's 10 s of good reports), so
     // each outage is scored up to the next one.
     for (k, &(a, b)) in r.gps_outages.iter().enumerate() {
@@ -256,6 +269,26 @@ fn demo_summary(r: &crate::sim::standin::StandinReport, s: &crate::live::RunSumm
                 "not switched".to_string()
             } else {
                 sets.join(", ")
+            }
+        );
+    }
+    if let Some(a) = &r.autopilot {
+        let v = a.vpe_counts;
+        let _ = writeln!(
+            o,
+            "  the autopilot: {} headings fused, {} aligned at the switch, {} rejected by its gate, \
+             {} ignored on set 1; {} yaw resets; on set {} at the end",
+            v.fused, v.aligned, v.rejected, v.ignored, a.yaw_resets, a.source_set
+        );
+    }
+    if let Some(&(t, _)) = r.arming.first() {
+        let refused = r.arming.iter().filter(|a| !a.1).count();
+        let _ = writeln!(
+            o,
+            "  arming (asked from {t:.0} s): {}",
+            match r.arming.iter().find(|a| a.1) {
+                Some(&(ok, _)) => format!("armed at {ok:.1} s after {refused} refusals"),
+                None => format!("refused {refused} times (PreArm: VisOdom: not healthy)"),
             }
         );
     }

@@ -5,6 +5,11 @@
 //!
 //! It binds a socket and waits for the bridge's first packet (PX4 wakes a
 //! link the same way), then replies to that address.
+//!
+//! Bound to a [`Simulator`] instead of records ([`Standin::bind_sim`]), it
+//! plays the simulator tick by tick and hands it what the bridge sends, so
+//! the autopilot model's ATTITUDE answers the headings (the closed loop over
+//! a real link); the simulator then acknowledges the commands itself.
 
 // REQUEST_DATA_STREAM is deprecated in the XML, but it is the fallback that
 // older ArduPilot firmware still honours.
@@ -22,6 +27,8 @@ use crate::estimator::angle;
 use crate::estimator::heading;
 use crate::live::signing::LinkSigning;
 use crate::replay::report::ErrorStats;
+use crate::sim::autopilot::Ekf3Status;
+use crate::sim::Simulator;
 use crate::tlog::{Frame, TlogDecoder};
 
 /// How the stand-in behaves.
@@ -47,6 +54,10 @@ pub struct StandinOptions {
     pub signing: Option<([u8; 32], u8)>,
     /// A second peer on the same link.
     pub spoofer: Option<Spoofer>,
+    /// With a simulator: ask its autopilot to arm at this log time, s, and
+    /// again every `arm_retry_s` until it does.
+    pub arm_after_s: Option<f64>,
+    pub arm_retry_s: f64,
 }
 
 /// A second peer that sends, from its own socket, a poisoned copy of every
@@ -77,6 +88,8 @@ impl Default for StandinOptions {
             garbage_every: None,
             signing: None,
             spoofer: None,
+            arm_after_s: None,
+            arm_retry_s: 10.0,
         }
     }
 }
@@ -124,6 +137,13 @@ pub struct StandinReport {
     pub not_signed_ok: u64,
     /// Packets the spoofer sent.
     pub spoofed_sent: u64,
+    /// With a simulator: arm requests (log s, accepted) and the autopilot
+    /// model's state at the end.
+    pub arming: Vec<(f64, bool)>,
+    pub autopilot: Option<Ekf3Status>,
+    /// The autopilot's own yaw in the first and the last 60 s of each outage.
+    pub autopilot_outage_first_60_s: ErrorStats,
+    pub autopilot_outage_last_60_s: ErrorStats,
 }
 
 impl StandinReport {
@@ -182,6 +202,31 @@ pub async fn play_to_run(
     on_bound: impl FnOnce(SocketAddr),
 ) -> Result<(StandinReport, crate::live::RunSummary), PlayError> {
     let (standin, addr) = Standin::bind(records).await?;
+    run_against(standin, addr, cfg, opts, on_bound).await
+}
+
+/// [`play_to_run`] with the simulator stepped live instead of records: the
+/// bridge's headings reach the autopilot model.
+///
+/// # Errors
+/// As [`play_to_run`].
+pub async fn play_sim_to_run(
+    sim: Simulator,
+    cfg: crate::config::Config,
+    opts: &StandinOptions,
+    on_bound: impl FnOnce(SocketAddr),
+) -> Result<(StandinReport, crate::live::RunSummary), PlayError> {
+    let (standin, addr) = Standin::bind_sim(sim).await?;
+    run_against(standin, addr, cfg, opts, on_bound).await
+}
+
+async fn run_against(
+    standin: Standin,
+    addr: SocketAddr,
+    cfg: crate::config::Config,
+    opts: &StandinOptions,
+    on_bound: impl FnOnce(SocketAddr),
+) -> Result<(StandinReport, crate::live::RunSummary), PlayError> {
     on_bound(addr);
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let url = format!("udpout:{addr}");
@@ -200,6 +245,7 @@ pub async fn play_to_run(
 pub struct Standin {
     socket: UdpSocket,
     records: Vec<(u64, Frame)>,
+    sim: Option<Box<Simulator>>,
 }
 
 impl Standin {
@@ -210,7 +256,24 @@ impl Standin {
     pub async fn bind(records: Vec<(u64, Frame)>) -> std::io::Result<(Standin, SocketAddr)> {
         let socket = UdpSocket::bind("127.0.0.1:0").await?;
         let addr = socket.local_addr()?;
-        Ok((Standin { socket, records }, addr))
+        Ok((
+            Standin {
+                socket,
+                records,
+                sim: None,
+            },
+            addr,
+        ))
+    }
+
+    /// Binds `127.0.0.1:0` to play `sim`, stepped as the records fall due.
+    ///
+    /// # Errors
+    /// The socket cannot be bound.
+    pub async fn bind_sim(sim: Simulator) -> std::io::Result<(Standin, SocketAddr)> {
+        let (mut standin, addr) = Standin::bind(Vec::new()).await?;
+        standin.sim = Some(Box::new(sim));
+        Ok((standin, addr))
     }
 
     /// Plays every record, then lingers; returns what came back.
@@ -218,11 +281,18 @@ impl Standin {
     /// # Errors
     /// The socket failed, or the bridge sent nothing within `wait_for_bridge`.
     pub async fn play(self, opts: &StandinOptions) -> std::io::Result<StandinReport> {
+        let t0 = match &self.sim {
+            Some(sim) => sim.start_unix_us(),
+            None => self.records.first().map_or(0, |r| r.0),
+        };
         let mut st = State {
             signer: opts.signing.map(|(k, l)| LinkSigning::new(k, l, false)),
             key: opts.signing.map(|(k, _)| k),
+            next_arm_s: opts.arm_after_s,
+            sim: self.sim,
             ..Default::default()
         };
+        let mut records = self.records.into_iter();
         let spoofer = match &opts.spoofer {
             Some(sp) => Some(SpoofPeer {
                 socket: UdpSocket::bind("127.0.0.1:0").await?,
@@ -249,11 +319,11 @@ impl Standin {
             }
         };
         let start = Instant::now();
-        let t0 = self.records.first().map_or(0, |r| r.0);
         let speed = opts.speed.max(1e-3);
         let mut i = 0;
+        let mut next = st.next_record(&mut records);
         let end = loop {
-            let due = self.records.get(i).map(|(t, _)| {
+            let due = next.as_ref().map(|(t, _)| {
                 let log_s = t.saturating_sub(t0) as f64 * 1e-6;
                 start + Duration::from_secs_f64(log_s / speed)
             });
@@ -261,7 +331,10 @@ impl Standin {
                 break Instant::now() + opts.linger;
             };
             if Instant::now() >= due {
-                let (t, frame) = self.records[i];
+                let Some((t, frame)) = next.take() else {
+                    continue;
+                };
+                next = st.next_record(&mut records);
                 i += 1;
                 let log_s = t.saturating_sub(t0) as f64 * 1e-6;
                 if let Some((a, b)) = opts.silence {
@@ -270,6 +343,7 @@ impl Standin {
                     }
                 }
                 st.log_s = log_s;
+                st.maybe_arm(opts);
                 st.on_played(t, &frame);
                 self.socket.send_to(&st.wire(&frame), peer).await?;
                 st.spoof(&frame, peer).await?;
@@ -376,6 +450,11 @@ struct State {
     /// The key the bridge's signatures are checked against.
     key: Option<[u8; 32]>,
     spoofer: Option<SpoofPeer>,
+    /// Played tick by tick instead of records, and told what comes back.
+    sim: Option<Box<Simulator>>,
+    /// Records of the tick stepped last, not yet played.
+    sim_pending: std::collections::VecDeque<(u64, Frame)>,
+    next_arm_s: Option<f64>,
     log_s: f64,
     /// The autopilot's ids, from the log's first HEARTBEAT.
     autopilot: Option<(u8, u8)>,
@@ -386,9 +465,39 @@ struct State {
     position: Option<(f64, f64, f64)>,
     declination: Option<(f64, f64)>,
     outage_start: Option<f64>,
+    /// (log s, autopilot yaw error) inside outages, for the last 60 s of each.
+    outage_errors: Vec<(f64, f64)>,
 }
 
 impl State {
+    /// The next record to play: from the simulator (stepping it) or the list.
+    fn next_record(
+        &mut self,
+        records: &mut std::vec::IntoIter<(u64, Frame)>,
+    ) -> Option<(u64, Frame)> {
+        let Some(sim) = self.sim.as_mut() else {
+            return records.next();
+        };
+        let mut batch = Vec::new();
+        while self.sim_pending.is_empty() && sim.step(&mut batch) {
+            self.sim_pending.extend(batch.drain(..));
+        }
+        self.sim_pending.pop_front()
+    }
+
+    /// The pilot's arm request, once due (and again until it is accepted).
+    fn maybe_arm(&mut self, opts: &StandinOptions) {
+        let (Some(sim), Some(at)) = (self.sim.as_mut(), self.next_arm_s) else {
+            return;
+        };
+        if self.log_s < at {
+            return;
+        }
+        let ok = sim.arm_request().is_ok();
+        self.report.arming.push((self.log_s, ok));
+        self.next_arm_s = (!ok).then(|| at + opts.arm_retry_s.max(0.1));
+    }
+
     /// The bytes to send for a record: as recorded, or re-encoded and signed.
     fn wire(&self, frame: &Frame) -> Vec<u8> {
         match (&self.signer, frame.parse()) {
@@ -426,8 +535,13 @@ impl State {
                 let (roll, pitch, yaw) = (f64::from(s.roll), f64::from(s.pitch), f64::from(s.yaw));
                 if let Some((boot_s, att_yaw)) = self.last_attitude {
                     self.truth.push((boot_s, yaw));
-                    if in_outage {
-                        self.report.autopilot_outage.add(angle::diff(att_yaw, yaw));
+                    if let Some(start) = self.outage_start {
+                        let e = angle::diff(att_yaw, yaw);
+                        self.report.autopilot_outage.add(e);
+                        if self.log_s - start < 60.0 {
+                            self.report.autopilot_outage_first_60_s.add(e);
+                        }
+                        self.outage_errors.push((self.log_s, e));
                     }
                 }
                 self.last_truth = Some((roll, pitch, yaw));
@@ -541,6 +655,11 @@ impl State {
                 self.report.spoofed_sent += 1;
             }
         }
+        if let Some(sim) = self.sim.as_mut() {
+            // The simulator acknowledges commands itself, with its records.
+            sim.on_message(&h, &msg);
+        }
+        let simulated = self.sim.is_some();
         let reply = match msg {
             MavMessage::HEARTBEAT(hb) => {
                 self.report.heartbeats.push((
@@ -556,11 +675,11 @@ impl State {
                     self.report
                         .interval_requests
                         .push((c.param1 as u32, c.param2));
-                    opts.ack_intervals.then(|| ack(c.command))
+                    (opts.ack_intervals && !simulated).then(|| ack(c.command))
                 }
                 MavCmd::MAV_CMD_SET_EKF_SOURCE_SET => {
                     self.report.source_sets.push((self.log_s, c.param1 as u8));
-                    opts.ack_source_set.then(|| ack(c.command))
+                    (opts.ack_source_set && !simulated).then(|| ack(c.command))
                 }
                 _ => None,
             },
@@ -600,6 +719,14 @@ impl State {
         if let Some(s) = self.outage_start.take() {
             self.report.gps_outages.push((s, self.log_s));
         }
+        for &(a, b) in &self.report.gps_outages {
+            for &(t, e) in &self.outage_errors {
+                if t >= (b - 60.0).max(a) && t < b {
+                    self.report.autopilot_outage_last_60_s.add(e);
+                }
+            }
+        }
+        self.report.autopilot = self.sim.as_ref().and_then(|s| s.autopilot_status());
         self.truth.sort_by(|a, b| a.0.total_cmp(&b.0));
         for h in &mut self.report.headings {
             let i = self.truth.partition_point(|&(t, _)| t < h.boot_s);
