@@ -138,15 +138,9 @@ fn given_the_rover_course_when_the_core_closes_the_loop_then_the_autopilot_yaw_i
     }
 }
 
-trait NanOrBelow {
-    fn is_nan_or_below(self, limit: f64) -> bool;
-}
-
-impl NanOrBelow for f64 {
-    /// No heading sent with GPS is no heading worse than the autopilot's.
-    fn is_nan_or_below(self, limit: f64) -> bool {
-        self.is_nan() || self <= limit
-    }
+/// No heading sent with GPS is no heading worse than the autopilot's.
+fn nan_or_at_most(x: f64, limit: f64) -> bool {
+    x.is_nan() || x <= limit
 }
 
 /// ATTITUDE yaw against the truth over the last 5 of 10 minutes with GPS.
