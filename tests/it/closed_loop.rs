@@ -133,8 +133,10 @@ fn given_the_rover_course_when_the_core_closes_the_loop_then_the_autopilot_yaw_i
             "{:?}",
             r.source_sets
         );
-        assert!(rms(&r.sent_yaw.with_gps_last_5_min)
-            .is_nan_or_below(rms(&r.autopilot_yaw.with_gps_last_5_min) + 0.2));
+        assert!(nan_or_at_most(
+            rms(&r.sent_yaw.with_gps_last_5_min),
+            rms(&r.autopilot_yaw.with_gps_last_5_min) + 0.2
+        ));
     }
 }
 
