@@ -84,11 +84,30 @@ pub struct HeadingConfig {
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum SendPolicy {
-    /// Only while GPS is not healthy (and the model is ready).
+    /// By autopilot: on ArduPilot a stream from the first heartbeat (a
+    /// keep-alive EKF3 counts but never fuses until the model is ready, then
+    /// the heading); elsewhere as `Outage`.
     #[default]
+    Auto,
+    /// Only while GPS is not healthy (and the model is ready).
     Outage,
     /// Whenever the model is ready.
     Always,
+}
+
+/// How the heading's uncertainty is written into the pose covariance.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum CovarianceEncoding {
+    /// From the heartbeat's autopilot field (ArduPilot, else PX4's, which is
+    /// MAVLink's own meaning).
+    #[default]
+    Auto,
+    /// Yaw σ^1.5 at index 20 and no roll/pitch terms: what ArduPilot's error
+    /// formula turns back into σ.
+    Ardupilot,
+    /// Yaw variance σ² at index 20.
+    Px4,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -97,6 +116,10 @@ pub struct OutputConfig {
     /// VISION_POSITION_ESTIMATE rate, Hz of message time.
     pub rate_hz: f64,
     pub send: SendPolicy,
+    pub covariance: CovarianceEncoding,
+    /// STATUSTEXT notices and NAMED_VALUE_FLOAT values for the ground station
+    /// (and the autopilot's log).
+    pub notices: bool,
     /// Our component id (197: MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY).
     pub component_id: u8,
     /// Time constant of the filter that fuses successive compensated
@@ -116,7 +139,9 @@ impl Default for OutputConfig {
     fn default() -> Self {
         OutputConfig {
             rate_hz: 10.0,
-            send: SendPolicy::Outage,
+            send: SendPolicy::Auto,
+            covariance: CovarianceEncoding::Auto,
+            notices: true,
             component_id: 197,
             fusion_tau_s: 15.0,
             switch_source_set: false,

@@ -11,8 +11,10 @@ use std::collections::VecDeque;
 use mavlink::dialects::ardupilotmega::MavMessage;
 use mavlink::MavHeader;
 
-use crate::config::{Config, SendPolicy};
-use crate::core::output::vision_position_estimate;
+use crate::config::Config;
+use crate::core::following::FollowingCheck;
+use crate::core::notices::{Facts, Narrator, Notice};
+use crate::core::output::{self, Firmware, Transmit};
 use crate::core::state::{BridgeState, StateError, FORMAT_VERSION};
 use crate::core::telemetry::{self, BootClock, CompassId, MagSample, Telemetry};
 use crate::estimator::ageing::Ageing;
@@ -135,6 +137,11 @@ pub struct Counters {
     pub anomaly_inflated: u64,
     pub anomaly_stopped: u64,
     pub sent: u64,
+    /// ODOMETRY keep-alives sent (ArduPilot, before the heading is earned).
+    pub keepalive_sent: u64,
+    /// STATUSTEXT notices and NAMED_VALUE_FLOAT values sent.
+    pub notices_sent: u64,
+    pub values_sent: u64,
     pub reboots: u32,
     /// Magnetometer samples skipped because the field's magnitude is not a
     /// compass reading (near zero, or far beyond the Earth's field).
@@ -206,6 +213,16 @@ pub struct Bridge {
     positions: PositionGuard,
     /// The yaw the fused heading is carried with.
     propagation: YawPropagation,
+    /// The autopilot's firmware, from its heartbeat.
+    firmware: Option<Firmware>,
+    narrator: Narrator,
+    following: FollowingCheck,
+    /// σ of the last heading sent, degrees.
+    last_sigma_deg: Option<f64>,
+    /// A heading went out in an outage while handling the current message.
+    sent_in_outage: bool,
+    /// The attitude time last given to the following check.
+    followed_attitude_t_s: f64,
 }
 
 impl Bridge {
@@ -259,6 +276,12 @@ impl Bridge {
             reference: ReferenceGuard::default(),
             positions: PositionGuard::default(),
             propagation: YawPropagation::default(),
+            firmware: None,
+            narrator: Narrator::default(),
+            following: FollowingCheck::default(),
+            last_sigma_deg: None,
+            sent_in_outage: false,
+            followed_attitude_t_s: f64::NEG_INFINITY,
         }
     }
 
@@ -411,6 +434,13 @@ impl Bridge {
             {
                 self.autopilot = Some((hb.system_id, hb.component_id));
                 self.px4 = hb.is_px4;
+                self.firmware = Some(if hb.is_ardupilot {
+                    Firmware::ArduPilot
+                } else if hb.is_px4 {
+                    Firmware::Px4
+                } else {
+                    Firmware::Other
+                });
                 self.check_vehicle();
             }
         }
@@ -460,6 +490,7 @@ impl Bridge {
         let reason = self.gps.on_time(self.clock.now_s(), self.forced());
         self.gps_changed(was, reason, obs);
         self.maybe_send(out, obs);
+        self.narrate(out);
     }
 
     fn gps_changed(&mut self, was: GpsState, reason: Option<GpsFail>, obs: &mut dyn Observer) {
@@ -844,20 +875,75 @@ impl Bridge {
 
     fn maybe_send(&mut self, out: &mut Vec<Outgoing>, obs: &mut dyn Observer) {
         let gps = self.gps.state();
-        let wanted = match self.cfg.output.send {
-            SendPolicy::Always => true,
-            SendPolicy::Outage => gps != GpsState::Healthy,
-        };
-        if !wanted || self.readiness.verdict().is_err() || self.anomaly_stop {
-            return;
-        }
         let now = self.clock.now_s();
         if now < self.next_send_s {
             return;
         }
-        let Some(att) = self.latest_attitude else {
+        let earned = self.readiness.verdict().is_ok() && !self.anomaly_stop;
+        let heading = if earned { self.heading_now(now) } else { None };
+        let firmware = self.firmware;
+        let send = output::decide(
+            self.cfg.output.send,
+            firmware,
+            gps == GpsState::Healthy,
+            heading.is_some(),
+        );
+        if send == Transmit::Nothing {
+            return;
+        }
+        let period = 1.0 / self.cfg.output.rate_hz;
+        self.next_send_s = if now - self.next_send_s > period {
+            now + period
+        } else {
+            self.next_send_s + period
+        };
+        if self.autopilot.is_none() {
+            return;
+        }
+        let boot_us = (self.clock.to_boot_s(now).max(0.0) * 1e6) as u64;
+        let msg = match (send, heading) {
+            (Transmit::Heading, Some((att, yaw, var))) => {
+                let encoding = output::encoding_for(self.cfg.output.covariance, firmware);
+                output::vision_position_estimate(
+                    boot_us,
+                    att.roll_rad,
+                    att.pitch_rad,
+                    yaw,
+                    var,
+                    self.reset_counter,
+                    encoding,
+                )
+            }
+            _ => {
+                self.push_out(out, output::odometry_keepalive(boot_us, self.reset_counter));
+                self.counters.keepalive_sent += 1;
+                return;
+            }
+        };
+        let Some((_, yaw, var)) = heading else {
             return;
         };
+        self.push_out(out, msg);
+        self.counters.sent += 1;
+        self.last_sigma_deg = Some(var.max(0.0).sqrt().to_degrees());
+        self.following.on_sent(now, yaw, var);
+        if gps != GpsState::Healthy {
+            self.sent_in_outage = true;
+            // PX4 has no source sets: it fuses our yaw as soon as it gets it.
+            if firmware != Some(Firmware::ArduPilot) {
+                self.following.start(now);
+            }
+        }
+        obs.event(&Event::Sent {
+            t_s: now,
+            yaw_rad: yaw,
+            variance_rad2: var,
+        });
+    }
+
+    /// The fused heading carried to `now` and the attitude it goes out with.
+    fn heading_now(&self, now: f64) -> Option<(telemetry::AttitudeSample, f64, f64)> {
+        let att = self.latest_attitude?;
         // The newest attitude, carried to now with its yaw rate; a rate no
         // gyro measures (NaN, ±∞, beyond 2000°/s) carries nothing: the yaw
         // goes out as it was at the ATTITUDE's time.
@@ -866,41 +952,97 @@ impl Bridge {
             .filter(|r| r.abs() <= MAX_GYRO_RATE_RAD_S)
             .unwrap_or(0.0);
         let yaw_now = self.propagation.yaw(att.yaw_rad + rate * dt);
-        let Some((yaw, var)) = self.fusion.heading(now, yaw_now) else {
-            return;
-        };
-        let period = 1.0 / self.cfg.output.rate_hz;
-        self.next_send_s = if now - self.next_send_s > period {
-            now + period
-        } else {
-            self.next_send_s + period
-        };
+        let (yaw, var) = self.fusion.heading(now, yaw_now)?;
+        Some((att, yaw, var))
+    }
+
+    fn push_out(&mut self, out: &mut Vec<Outgoing>, msg: MavMessage) {
         let Some((sys, _)) = self.autopilot else {
             return;
         };
-        let boot_us = (self.clock.to_boot_s(now).max(0.0) * 1e6) as u64;
         out.push(Outgoing {
             header: MavHeader {
                 system_id: sys as u32,
                 component_id: self.cfg.output.component_id,
                 sequence: self.sequence,
             },
-            msg: vision_position_estimate(
-                boot_us,
-                att.roll_rad,
-                att.pitch_rad,
-                yaw,
-                var,
-                self.reset_counter,
-            ),
+            msg,
         });
         self.sequence = self.sequence.wrapping_add(1);
-        self.counters.sent += 1;
-        obs.event(&Event::Sent {
-            t_s: now,
-            yaw_rad: yaw,
-            variance_rad2: var,
-        });
+    }
+
+    /// The following check fed with the newest attitude, and what the
+    /// ground station is told (notices, values).
+    fn narrate(&mut self, out: &mut Vec<Outgoing>) {
+        let now = self.clock.now_s();
+        if self.gps.state() == GpsState::Healthy && self.following.running() {
+            self.following.stop();
+        }
+        if self.latest_attitude_t_s > self.followed_attitude_t_s {
+            self.followed_attitude_t_s = self.latest_attitude_t_s;
+            if let Some(a) = self.latest_attitude {
+                self.following
+                    .on_attitude(self.latest_attitude_t_s, a.yaw_rad);
+            }
+        }
+        let facts = Facts {
+            ready: self.readiness.verdict(),
+            gps: self.gps.state(),
+            heading_sent_in_outage: std::mem::take(&mut self.sent_in_outage),
+            sigma_deg: self.last_sigma_deg,
+            innovation_rms_deg: self.innovation_rms_deg(),
+            anomaly_stop: self.anomaly_stop,
+            following: self.following.verdict(),
+            mag_delay_ms: self.mag_delay_ms(),
+        };
+        self.narrator.observe(now, &facts);
+        if !self.cfg.output.notices || self.autopilot.is_none() {
+            return;
+        }
+        let boot_ms = (self.clock.to_boot_s(now).max(0.0) * 1e3) as u32;
+        let mut msgs = Vec::new();
+        self.narrator.poll(now, boot_ms, &facts, &mut msgs);
+        for m in msgs {
+            match m {
+                MavMessage::STATUSTEXT(_) => self.counters.notices_sent += 1,
+                _ => self.counters.values_sent += 1,
+            }
+            self.push_out(out, m);
+        }
+    }
+
+    /// The autopilot acknowledged (or never acknowledged) the EKF source set
+    /// `set`: told to the ground station; after the switch to the outage set
+    /// the following check starts.
+    pub fn on_source_set(&mut self, set: u8, acknowledged: bool) {
+        let now = self.clock.now_s();
+        self.narrator.source_set(now, set, acknowledged);
+        if acknowledged && set == self.cfg.output.source_set_outage {
+            self.following.start(now);
+        } else if set == self.cfg.output.source_set_gps {
+            self.following.stop();
+        }
+    }
+
+    /// Queues a notice for the ground station (e.g. a setup finding).
+    pub fn tell(&mut self, notice: Notice) {
+        self.narrator.tell(self.clock.now_s(), notice);
+    }
+
+    /// Whether the autopilot's yaw follows what we send, once judged.
+    pub fn autopilot_following(&self) -> Option<bool> {
+        self.following.verdict()
+    }
+
+    /// The autopilot's firmware, once its heartbeat is seen.
+    pub fn firmware(&self) -> Option<Firmware> {
+        self.firmware
+    }
+
+    /// The magnetometer's delay behind its time stamp, ms: `None` until it
+    /// is estimated (the value `MB_MDELAY` reports).
+    pub fn mag_delay_ms(&self) -> Option<f64> {
+        None
     }
 
     /// Forgets the learned model (a reset): the heading may jump, so the
@@ -1005,7 +1147,15 @@ mod tests {
             "{} {before}",
             b.now_s()
         );
-        assert!(out.is_empty());
+        // Not ready: no heading, only ArduPilot's keep-alive and the values.
+        assert!(
+            out.iter().all(|o| matches!(
+                o.msg,
+                MavMessage::ODOMETRY(_) | MavMessage::NAMED_VALUE_FLOAT(_)
+            )),
+            "{out:?}"
+        );
+        assert!(out.iter().any(|o| matches!(o.msg, MavMessage::ODOMETRY(_))));
     }
 
     #[test]

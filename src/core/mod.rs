@@ -4,7 +4,10 @@
 //! here touches a socket, a file or the wall clock.
 
 pub mod bridge;
+pub mod check;
 pub mod citizen;
+pub mod following;
+pub mod notices;
 pub mod output;
 pub mod state;
 pub mod telemetry;

@@ -20,6 +20,7 @@ pub struct HeartbeatInfo {
     /// True when the sender says it is an autopilot (not a GCS or companion).
     pub is_autopilot: bool,
     pub is_px4: bool,
+    pub is_ardupilot: bool,
 }
 
 /// One domain sample.
@@ -91,6 +92,7 @@ pub fn from_mavlink(header: &MavHeader, msg: &MavMessage) -> Option<Telemetry> {
                         | MavType::MAV_TYPE_ADSB
                 ),
             is_px4: h.autopilot == MavAutopilot::MAV_AUTOPILOT_PX4,
+            is_ardupilot: h.autopilot == MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
         }),
         MavMessage::RAW_IMU(m) => scaled_mag(
             boot_from_us(m.time_usec),

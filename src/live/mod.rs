@@ -187,6 +187,8 @@ pub struct LiveCore {
     sequence: u8,
     /// When packets dropped by the signature check were last reported (wall s).
     rejected_reported_s: Option<f64>,
+    /// Source-set outcomes already passed to the bridge.
+    source_sets_told: usize,
 }
 
 impl LiveCore {
@@ -208,6 +210,7 @@ impl LiveCore {
             link: LinkCounters::default(),
             sequence: 0,
             rejected_reported_s: None,
+            source_sets_told: 0,
         }
     }
 
@@ -318,6 +321,11 @@ impl LiveCore {
             s.poll(wall_s, target, &mut cmds);
         }
         self.source.poll(wall_s, target, &mut cmds);
+        let told = self.source_sets_told;
+        for &(_, set, acknowledged) in self.source.history.get(told..).unwrap_or(&[]) {
+            self.bridge.on_source_set(set, acknowledged);
+        }
+        self.source_sets_told = self.source.history.len();
         self.link.commands_sent += cmds.len() as u64;
         for c in cmds {
             self.push(c);
@@ -400,6 +408,7 @@ impl LiveCore {
             failed_saves: 0,
             state_fault: None,
             source_set: self.source.confirmed,
+            autopilot_following: self.bridge.autopilot_following(),
             rates_hz: self.rates.measured_hz,
         }
     }
@@ -609,6 +618,9 @@ pub struct Status {
     /// Why saving fails, while it does (`None` once a save succeeds again).
     pub state_fault: Option<String>,
     pub source_set: Option<u8>,
+    /// Whether the autopilot's yaw follows our heading after the switch to
+    /// the outage set (`None`: not judged, e.g. GPS healthy).
+    pub autopilot_following: Option<bool>,
     /// Measured RAW_IMU, ATTITUDE, GPS_RAW_INT, SYS_STATUS rates, Hz.
     pub rates_hz: [Option<f64>; 4],
 }

@@ -164,6 +164,9 @@ struct Evaluator {
     sent_2s: u64,
     no_truth: u64,
     outages: Vec<OutageReport>,
+    /// GPS is not healthy: headings sent now are scored (with `send =
+    /// "auto"` an ArduPilot also gets them while GPS is good, unused on set 1).
+    in_outage: bool,
     csv: Option<(PathBuf, BufWriter<File>)>,
     csv_error: Option<ReplayError>,
     plot: Option<PlotData>,
@@ -314,7 +317,7 @@ impl Observer for Evaluator {
                 t_s,
                 yaw_rad,
                 variance_rad2,
-            } => {
+            } if self.in_outage => {
                 self.pending.push_back(Pending::Sent {
                     t_s,
                     yaw: yaw_rad,
@@ -328,6 +331,7 @@ impl Observer for Evaluator {
             Event::Attitude { t_s, yaw_rad } if !self.use_simstate => self.truth(t_s, yaw_rad),
             Event::Gps { state, ready, .. } => {
                 let log_s = self.log_s;
+                self.in_outage = state == GpsState::Lost;
                 match state {
                     GpsState::Lost => self.outages.push(OutageReport {
                         start_s: log_s,
@@ -409,6 +413,7 @@ pub fn replay(cfg: &Config, log: &Path, opts: &ReplayOptions) -> Result<Report, 
         sent_2s: 0,
         no_truth: 0,
         outages: Vec::new(),
+        in_outage: false,
         csv,
         csv_error: None,
         plot: opts

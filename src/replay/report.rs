@@ -79,7 +79,8 @@ pub struct HeadingErrors {
     pub compensated: TrainOutage,
 }
 
-/// The error of what was sent, against the truth at the moment of sending.
+/// The error of what was sent in outages (GPS lost), against the truth at
+/// the moment of sending.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct SentErrors {
     #[serde(flatten)]

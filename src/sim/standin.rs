@@ -110,6 +110,11 @@ pub struct StandinReport {
     /// SET_EKF_SOURCE_SET commands: (log s, set).
     pub source_sets: Vec<(f64, u8)>,
     pub headings: Vec<Heading>,
+    /// ODOMETRY keep-alives: (log s, frame_id, child_frame_id, quality).
+    pub keepalives: Vec<(f64, u8, u8, i8)>,
+    /// STATUSTEXTs: (log s, severity, text); NAMED_VALUE_FLOATs: (log s, name, value).
+    pub statustexts: Vec<(f64, u8, String)>,
+    pub named_values: Vec<(f64, String, f32)>,
     /// GPS outages in the log (fix below 3D): (start, end) log s.
     pub gps_outages: Vec<(f64, f64)>,
     /// Inside those outages, against the truth: the uncompensated magnetometer
@@ -579,6 +584,27 @@ impl State {
                     truth_rad: None,
                     component_id: h.component_id,
                 });
+                None
+            }
+            MavMessage::ODOMETRY(o) => {
+                self.report.keepalives.push((
+                    self.log_s,
+                    o.frame_id as u8,
+                    o.child_frame_id as u8,
+                    o.quality,
+                ));
+                None
+            }
+            MavMessage::STATUSTEXT(t) => {
+                let text = t.text.to_str().unwrap_or("").to_string();
+                self.report
+                    .statustexts
+                    .push((self.log_s, t.severity as u8, text));
+                None
+            }
+            MavMessage::NAMED_VALUE_FLOAT(v) => {
+                let name = v.name.to_str().unwrap_or("").to_string();
+                self.report.named_values.push((self.log_s, name, v.value));
                 None
             }
             _ => None,

@@ -273,14 +273,25 @@ fn feed(
     shift_boot_time(&mut msg, boot_shift_us);
     bridge.handle(recv, &m.1, &msg, out, &mut NoObserver);
     check_sent(out);
-    let n = out.len();
+    let n = out
+        .iter()
+        .filter(|o| matches!(o.msg, MavMessage::VISION_POSITION_ESTIMATE(_)))
+        .count();
     out.clear();
     n
 }
 
-/// Every heading sent is one an autopilot can take.
+/// Every heading sent is one an autopilot can take; every keep-alive is one
+/// ArduPilot counts and never fuses.
 fn check_sent(out: &[Outgoing]) {
     for o in out {
+        if let MavMessage::ODOMETRY(k) = &o.msg {
+            assert_eq!(
+                (k.frame_id as u8, k.child_frame_id as u8, k.quality),
+                (20, 12, -1)
+            );
+            assert!(k.vx.is_nan() && k.pose_covariance[0].is_nan());
+        }
         if let MavMessage::VISION_POSITION_ESTIMATE(v) = &o.msg {
             assert!(
                 v.yaw.is_finite() && v.yaw.abs() <= std::f32::consts::PI + 1e-5,

@@ -63,24 +63,73 @@ async fn run_against_a_standin_autopilot_sends_heading_through_the_outage() {
     assert_eq!(r.interval_requests[0].1, 100_000.0, "RAW_IMU at 10 Hz");
     assert!(r.data_stream_requests.is_empty());
 
-    // Nothing before the outage, which the log's own GPS_RAW_INT shows.
+    // The outage the log's own GPS_RAW_INT shows.
     assert_eq!(r.gps_outages.len(), 1);
     let (a, b) = r.gps_outages[0];
     assert!(
         (a - OUTAGE.0).abs() < 0.5 && (b - OUTAGE.1).abs() < 0.5,
         "{a} {b}"
     );
-    let first = r.headings.first().map(|h| h.log_s).unwrap();
-    assert!(first >= a && first < a + 1.0, "first heading at {first}");
     assert!(r.headings.iter().all(|h| h.component_id == 197));
 
+    // `send = "auto"` on ArduPilot: a stream from start-up that keeps VisOdom
+    // healthy for arming: the ODOMETRY keep-alive (frames 20/12, quality -1)
+    // until the model is ready, then the heading, long before the outage.
+    assert!(
+        r.keepalives.iter().all(|k| (k.1, k.2, k.3) == (20, 12, -1)),
+        "{:?}",
+        r.keepalives.first()
+    );
+    let first_keepalive = r.keepalives.first().map(|k| k.0).unwrap();
+    let first = r.headings.first().map(|h| h.log_s).unwrap();
+    assert!(
+        first_keepalive < 5.0,
+        "first keep-alive at {first_keepalive}"
+    );
+    assert!(first < a - 60.0, "first heading at {first}");
+    assert!(r.keepalives.iter().all(|k| k.0 <= first + 0.5));
+    let mut stream: Vec<f64> = r
+        .keepalives
+        .iter()
+        .map(|k| k.0)
+        .chain(r.headings.iter().map(|h| h.log_s))
+        .collect();
+    stream.sort_by(f64::total_cmp);
+    let rate = stream.len() as f64 / (r.log_duration_s - stream[0]);
+    assert!(rate >= 8.0, "{rate} Hz of log time");
+
     // Through the whole outage at ≥ 8 Hz of log time, as accurate as replay.
-    let inside: Vec<_> = r.headings.iter().filter(|h| h.log_s < b).collect();
+    let inside: Vec<_> = r
+        .headings
+        .iter()
+        .filter(|h| h.log_s >= a && h.log_s < b)
+        .collect();
     let rate = inside.len() as f64 / (b - a);
     assert!(rate >= 8.0, "{rate} Hz");
+    let after: Vec<_> = r.headings.iter().filter(|h| h.log_s >= a).collect();
     let e = r.heading_errors((a, f64::INFINITY)).summary();
     assert!(e.rms.unwrap() <= 1.5, "{e:?}");
-    assert!(e.n as f64 >= 0.9 * r.headings.len() as f64, "scored {e:?}");
+    assert!(e.n as f64 >= 0.9 * after.len() as f64, "scored {e:?}");
+
+    // The ground station is told, in this order.
+    let texts: Vec<&str> = r.statustexts.iter().map(|t| t.2.as_str()).collect();
+    let order = [
+        "ready",
+        "heading active",
+        "EKF source set 2 active",
+        "GPS back",
+    ];
+    let mut at = 0;
+    for want in order {
+        let k = texts[at..]
+            .iter()
+            .position(|t| t.contains(want))
+            .unwrap_or_else(|| panic!("no {want:?} after {:?} in {texts:?}", texts.get(at)));
+        at += k + 1;
+    }
+    assert!(r.statustexts.iter().all(|t| t.2.starts_with("magbridge: ")));
+    let sigmas = r.named_values.iter().filter(|v| v.1 == "MB_SIGMA").count();
+    assert!(sigmas as f64 >= 0.9 * r.log_duration_s, "{sigmas} MB_SIGMA");
 
     // Source set 2 within 2 s of the outage's start, back to 1 once GPS is healthy.
     assert_eq!(r.source_sets.len(), 2, "{:?}", r.source_sets);

@@ -5,11 +5,12 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use magbridge::config::Config;
+use magbridge::config::{Config, SendPolicy};
 use magbridge::estimator::angle;
 use magbridge::replay::{replay, ReplayOptions};
 use magbridge::tlog::TlogReader;
 use mavlink::dialects::ardupilotmega::{GpsFixType, MavMessage};
+use mavlink::Message as _;
 
 fn log(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -29,7 +30,10 @@ fn run(name: &str, outages: &[(f64, f64)]) -> magbridge::replay::report::Report 
 }
 
 /// (file, records, skipped bytes, CRC errors, magnetometer samples, training samples, headings sent)
-/// with the default configuration and no forced outage.
+/// with the default configuration and no forced outage. `send = "auto"` on
+/// these ArduPilot logs: a heading every 0.1 s of log time from readiness on
+/// (the keep-alive before it is counted in the other tests); the logs that
+/// never get ready send none.
 const GOLDEN: &[(&str, u64, u64, u64, u64, u64, u64)] = &[
     (
         "ardusub_bluerov_gpsdrop_2023-05-04.tlog",
@@ -40,8 +44,8 @@ const GOLDEN: &[(&str, u64, u64, u64, u64, u64, u64)] = &[
         121,
         0,
     ),
-    ("car-loop_seed1.tlog", 25200, 0, 0, 6000, 5899, 0),
-    ("car-loop_seed2_gpsloss.tlog", 25200, 0, 0, 6000, 4899, 1000),
+    ("car-loop_seed1.tlog", 25200, 0, 0, 6000, 5899, 5060),
+    ("car-loop_seed2_gpsloss.tlog", 25200, 0, 0, 6000, 4899, 5084),
     (
         "codelever_copter_2013-10-13_1658.tlog",
         16187,
@@ -66,9 +70,9 @@ const GOLDEN: &[(&str, u64, u64, u64, u64, u64, u64)] = &[
     // trained). Its own χ² gate refuses more of the codelever copter's
     // tumbling first minutes than the paper net did (404, paper 484; 406
     // before the fit's memory was counted in seconds).
-    ("copter-survey_seed1.tlog", 49800, 0, 0, 30000, 29495, 0),
-    ("figure8_seed1.tlog", 46200, 0, 0, 15000, 14749, 0),
-    ("plane-orbit_seed1.tlog", 46200, 0, 0, 15000, 14749, 0),
+    ("copter-survey_seed1.tlog", 49800, 0, 0, 30000, 29495, 5166),
+    ("figure8_seed1.tlog", 46200, 0, 0, 15000, 14749, 5707),
+    ("plane-orbit_seed1.tlog", 46200, 0, 0, 15000, 14749, 5650),
 ];
 
 #[test]
@@ -145,11 +149,37 @@ fn no_output_before_readiness_and_the_report_says_why() {
 }
 
 #[test]
-fn nothing_is_sent_while_gps_is_healthy() {
+fn with_gps_healthy_an_ardupilot_gets_the_keepalive_until_ready_then_the_heading() {
     let r = run("car-loop_seed1.tlog", &[]);
     assert!(r.outages.is_empty());
+    let ready_s = r.time_to_ready_s.unwrap();
+    assert!(ready_s < 120.0);
+    // 10 Hz of log time from the first attitude: keep-alives until ready
+    // (a few seconds of start-up without ATTITUDE send nothing), headings after.
+    let keepalive = r.sent["ODOMETRY"] as f64;
+    let headings = r.sent["VISION_POSITION_ESTIMATE"] as f64;
+    assert!(
+        (keepalive / 10.0 - ready_s).abs() < 2.0,
+        "{keepalive} keep-alives, ready at {ready_s} s"
+    );
+    assert!(
+        (headings / 10.0 - (600.0 - ready_s)).abs() < 2.0,
+        "{headings} headings, ready at {ready_s} s"
+    );
+    // Values once a second, one notice ("ready"), nothing unscored as an outage heading.
+    assert_eq!(r.sent["NAMED_VALUE_FLOAT"], 5 * 600);
+    assert_eq!(r.sent["STATUSTEXT"], 1);
+    assert_eq!(r.sent_heading_error_deg.summary.n, 0);
+}
+
+#[test]
+fn with_send_outage_nothing_is_sent_while_gps_is_healthy() {
+    let mut cfg = Config::embedded();
+    cfg.output.send = SendPolicy::Outage;
+    cfg.output.notices = false;
+    let r = replay(&cfg, &log("car-loop_seed1.tlog"), &ReplayOptions::default()).unwrap();
+    assert!(r.outages.is_empty());
     assert!(r.sent.is_empty(), "{:?}", r.sent);
-    assert!(r.time_to_ready_s.unwrap() < 120.0);
 }
 
 /// Seconds from the first record of the first GPS_RAW_INT without a 3D fix.
@@ -214,13 +244,18 @@ fn the_sent_file_holds_what_the_report_counts_with_record_times_of_the_cause() {
     let mut n = 0;
     let mut prev_yaw: Option<f64> = None;
     let mut max_step = 0f64;
+    let mut others = std::collections::BTreeMap::<String, u64>::new();
     for rec in TlogReader::open(&sent).unwrap() {
         let rec = rec.unwrap();
         assert!(input_times.contains(&rec.time_usec));
         let h = rec.frame.header();
         assert_eq!((h.system_id, h.component_id), (1, 197));
-        let MavMessage::VISION_POSITION_ESTIMATE(v) = rec.frame.parse().unwrap() else {
-            panic!("not a VISION_POSITION_ESTIMATE");
+        let v = match rec.frame.parse().unwrap() {
+            MavMessage::VISION_POSITION_ESTIMATE(v) => v,
+            other => {
+                *others.entry(other.message_name().to_string()).or_default() += 1;
+                continue;
+            }
         };
         assert_eq!((v.x, v.y, v.z), (0.0, 0.0, 0.0));
         assert!(v.covariance[20] > 0.0 && v.covariance[20].is_finite());
@@ -233,6 +268,12 @@ fn the_sent_file_holds_what_the_report_counts_with_record_times_of_the_cause() {
         n += 1;
     }
     assert_eq!(n, r.sent["VISION_POSITION_ESTIMATE"]);
+    // The rest: the keep-alive before ready, the values and notices.
+    let names: Vec<&str> = others.keys().map(String::as_str).collect();
+    assert_eq!(names, ["NAMED_VALUE_FLOAT", "ODOMETRY", "STATUSTEXT"]);
+    for (k, c) in &others {
+        assert_eq!(Some(c), r.sent.get(k), "{k}");
+    }
     // A car turns at most ~25°/s: 0.1 s apart, no step above 5°.
     assert!(max_step.to_degrees() < 5.0, "{}", max_step.to_degrees());
 }
@@ -377,7 +418,7 @@ fn the_papers_wavelet_denoising_runs_causally_in_replay() {
     let r = replay(&cfg, &log("car-loop_seed1.tlog"), &opts).unwrap();
     let comp = r.heading_error_deg.compensated.outage;
     assert!(comp.rms.unwrap() <= 1.0, "{comp:?}");
-    assert_eq!(r.sent["VISION_POSITION_ESTIMATE"], 1200);
+    assert_eq!(r.outages[0].sent, 1200);
 }
 
 #[test]

@@ -11,7 +11,7 @@
 
 use crate::common;
 
-use magbridge::config::Config;
+use magbridge::config::{Config, SendPolicy};
 use magbridge::sim::{Scenario, SimOptions};
 
 const OUTAGE: (f64, f64) = (360.0, 480.0);
@@ -30,7 +30,11 @@ fn coverage(scenario: Scenario) -> (f64, f64, f64, f64) {
             outages: vec![OUTAGE],
             anomalies: vec![],
         };
-        let (rec, _) = common::play(&opts, &Config::default());
+        // The outage's headings are scored: with "auto" an ArduPilot also gets
+        // them while GPS is good, which EKF3 does not fuse on set 1.
+        let mut cfg = Config::default();
+        cfg.output.send = SendPolicy::Outage;
+        let (rec, _) = common::play(&opts, &cfg);
         for (log_s, e, sigma) in rec.scored() {
             n += 1;
             in1 += usize::from(e.abs() <= sigma);
