@@ -1,8 +1,9 @@
-//! The command line: `demo`, `replay`, `simulate`, `distort`.
+//! The command line: `demo`, `run`, `check`, `replay`, `simulate`, `evaluate`, `distort`.
 
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
+use std::process::ExitCode;
 
 use anyhow::{anyhow, Context};
 use clap::{Parser, Subcommand};
@@ -41,6 +42,15 @@ pub enum Command {
         /// State directory (overrides state.dir).
         #[arg(long)]
         state_dir: Option<PathBuf>,
+    },
+    /// Checks that the autopilot is set up to use magbridge's heading: prints each
+    /// parameter as ok or the value to set; exit 0 all well, 1 findings, 2 link or config error.
+    Check {
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Connection URL (overrides link.connect).
+        #[arg(long)]
+        connect: Option<String>,
     },
     /// Replays a recorded telemetry log and reports how good the heading would have been.
     Replay {
@@ -277,12 +287,41 @@ fn simulate(
     Ok(summary)
 }
 
-/// Runs one command.
+/// `magbridge check`: 0 when all is well, 1 with findings.
+fn check(config: Option<&Path>, connect: Option<String>) -> anyhow::Result<ExitCode> {
+    let mut cfg = load_config(config)?;
+    if let Some(c) = connect {
+        cfg.link.connect = c;
+    }
+    let url = cfg.link.connect.clone();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    let report = rt.block_on(crate::live::check::check(&cfg, &url))?;
+    print!("{}", report.text());
+    Ok(if report.findings() == 0 {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(1)
+    })
+}
+
+/// Runs one command; the exit code for success (`check` has two).
 ///
 /// # Errors
-/// Anything a person must fix: a bad file, flag or config value.
-pub fn run(cli: Cli) -> anyhow::Result<()> {
+/// Anything a person must fix: a bad file, flag or config value, a link
+/// that cannot be opened.
+pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    if let Command::Check { config, connect } = cli.command {
+        return check(config.as_deref(), connect);
+    }
+    run_other(cli).map(|()| ExitCode::SUCCESS)
+}
+
+fn run_other(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Check { .. } => Ok(()),
         Command::Demo => demo(),
         Command::Run {
             config,

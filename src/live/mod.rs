@@ -7,6 +7,7 @@
 //! to send. [`run`] takes the link's URL and a shutdown future, so a test runs
 //! the whole program against a stand-in autopilot ([`standin`]).
 
+pub mod check;
 pub mod signing;
 pub mod store;
 
@@ -25,7 +26,9 @@ use tokio::time::Instant;
 
 use crate::config::Config;
 use crate::core::bridge::{Bridge, Event, Observer, Outgoing};
+use crate::core::check::{self as setup, ParamReader, Vehicle};
 use crate::core::citizen::{self, RateMonitor, SourceSwitch, StreamRequests};
+use crate::core::notices::{Notice, Severity};
 use crate::core::state::StateError;
 use crate::estimator::gps::GpsState;
 use signing::{LinkSigning, SigningError, Verdict};
@@ -189,6 +192,12 @@ pub struct LiveCore {
     rejected_reported_s: Option<f64>,
     /// Source-set outcomes already passed to the bridge.
     source_sets_told: usize,
+    /// The vehicle type of the autopilot's heartbeat.
+    vehicle: Option<Vehicle>,
+    /// The setup check at connect, while it reads parameters; `checked`
+    /// once it has reported.
+    params: Option<ParamReader>,
+    checked: bool,
 }
 
 impl LiveCore {
@@ -211,6 +220,9 @@ impl LiveCore {
             sequence: 0,
             rejected_reported_s: None,
             source_sets_told: 0,
+            vehicle: None,
+            params: None,
+            checked: false,
         }
     }
 
@@ -277,6 +289,13 @@ impl LiveCore {
         self.link_state = LinkState::Up;
         self.last_heard_s = wall_s;
         self.rates.count(msg.message_id());
+        if let MavMessage::HEARTBEAT(hb) = msg {
+            self.vehicle
+                .get_or_insert(Vehicle::from_mav_type(hb.mavtype));
+        }
+        if let Some(p) = self.params.as_mut() {
+            p.on_message(msg);
+        }
         if let MavMessage::COMMAND_ACK(a) = msg {
             let ours =
                 a.target_component == 0 || a.target_component == self.cfg.output.component_id;
@@ -330,6 +349,61 @@ impl LiveCore {
         for c in cmds {
             self.push(c);
         }
+        self.poll_check(wall_s, target);
+    }
+
+    /// The setup check at connect: the same parameters and findings as
+    /// `magbridge check`, read alongside everything else, logged once and
+    /// the findings told to the ground station.
+    fn poll_check(&mut self, wall_s: f64, target: (u8, u8)) {
+        if self.checked {
+            return;
+        }
+        let (Some(firmware), Some(vehicle)) = (self.bridge.firmware(), self.vehicle) else {
+            return;
+        };
+        let cfg = &self.cfg;
+        let reader = self.params.get_or_insert_with(|| {
+            ParamReader::new(firmware, setup::wanted(firmware, vehicle, cfg))
+        });
+        let mut requests = Vec::new();
+        reader.poll(wall_s, target, &mut requests);
+        let done = reader.result().map(|p| (p, reader.answers));
+        for r in requests {
+            self.push(r);
+        }
+        let Some((params, answers)) = done else {
+            return;
+        };
+        self.checked = true;
+        self.params = None;
+        if answers == 0 && !params.is_empty() {
+            tracing::warn!(
+                "setup check: the autopilot answered none of {} parameter requests",
+                params.len()
+            );
+            return;
+        }
+        let lines = setup::findings(&params, firmware, vehicle, &self.cfg);
+        let findings = lines.iter().filter(|l| l.is_finding()).count();
+        for l in &lines {
+            if l.is_finding() {
+                tracing::warn!("setup check: {l}");
+                if let setup::Verdict::Set { to, .. } = &l.verdict {
+                    self.bridge.tell(Notice::new(
+                        Severity::Warning,
+                        format!("set {} = {to}", l.name),
+                    ));
+                }
+            } else {
+                tracing::info!("setup check: {l}");
+            }
+        }
+        tracing::info!(
+            "setup check: {} {}: {findings} to change (`magbridge check` prints the same)",
+            firmware.name(),
+            vehicle.name()
+        );
     }
 
     /// The periodic duties: link timeout, command retries, rate watch.
@@ -634,9 +708,9 @@ impl<T> Drop for TaskGuard<T> {
     }
 }
 
-type Conn = AsyncConnection<MavMessage>;
+pub(crate) type Conn = AsyncConnection<MavMessage>;
 
-async fn connect(url: &str) -> std::io::Result<Conn> {
+pub(crate) async fn connect(url: &str) -> std::io::Result<Conn> {
     let mut c = mavlink::connect_async::<MavMessage>(url).await?;
     // ArduPilot ports may speak v1; we send v2.
     c.set_allow_recv_any_version(true);

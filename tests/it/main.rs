@@ -5,6 +5,7 @@
 mod anomaly;
 mod architecture;
 mod bad_input;
+mod check;
 mod common;
 mod disk_faults;
 mod fuzz_regressions;
