@@ -30,12 +30,16 @@
 //!     simulator).
 //! - [`config`]: the TOML configuration; composes the sections the modules own.
 //! - [`core`]: the sans-I/O session: [`core::telemetry`] (MAVLink to samples, the boot
-//!   clock), [`core::bridge`] (message in, messages out), [`core::citizen`]
+//!   clock), [`core::bridge`] (message in, messages out), [`core::output`] (what to
+//!   send when: heading, keep-alive, the covariance per autopilot), [`core::notices`]
+//!   (STATUSTEXT and NAMED_VALUE_FLOAT for the ground station), [`core::following`]
+//!   (whether the autopilot's yaw follows ours), [`core::check`] (the parameters that
+//!   decide whether our heading is used, read and judged), [`core::citizen`]
 //!   (heartbeat, stream requests, source-set switch), [`core::state`] (the saved
 //!   state's type and JSON).
 //! - [`live`]: the live bridge (`magbridge run`) on tokio: links, reconnects, signals;
-//!   [`live::store`] (the state file and the one atomic writer), [`live::signing`]
-//!   (MAVLink 2 signing).
+//!   [`live::check`] (`magbridge check` over the link), [`live::store`] (the state file
+//!   and the one atomic writer), [`live::signing`] (MAVLink 2 signing).
 //! - [`replay`]: a tlog through the core, scored against truth; [`replay::evaluate`]
 //!   (every log with every model, one table), [`replay::report`], [`replay::plot`].
 //! - [`tlog`]: `.tlog` records: frames, a resynchronising sans-I/O decoder, reader,

@@ -360,8 +360,11 @@ mod tests {
         };
         let rover = load("ardupilot-rover.toml");
         let copter = load("ardupilot-copter.toml");
+        let plane = load("ardupilot-plane.toml");
         let px4 = load("px4-copter.toml");
-        for c in [&rover, &copter, &px4] {
+        for c in [&rover, &copter, &plane, &px4] {
+            // The stream from start-up that lets an ArduPilot arm (as outage on PX4).
+            assert_eq!(c.output.send, SendPolicy::Auto);
             assert_eq!(
                 c.state.dir.as_deref(),
                 Some(Path::new("/var/lib/magbridge"))
@@ -369,12 +372,16 @@ mod tests {
             assert!(c.link.connect.starts_with("serial:"), "{}", c.link.connect);
         }
         // ArduPilot switches EKF3 source sets; PX4 has none.
-        assert!(rover.output.switch_source_set && copter.output.switch_source_set);
+        assert!(
+            rover.output.switch_source_set
+                && copter.output.switch_source_set
+                && plane.output.switch_source_set
+        );
         assert!(!px4.output.switch_source_set);
         // PX4 stops fusing external vision after ~400 ms of silence.
         assert!(px4.output.rate_hz >= 10.0);
         let count = std::fs::read_dir(&dir).map_or(0, |d| d.count());
-        assert_eq!(count, 3, "a new example gets a check here");
+        assert_eq!(count, 4, "a new example gets a check here");
     }
 
     #[test]

@@ -145,7 +145,7 @@ mod tests {
         let ours = |t: f64| 1.0 + 0.01 * t;
         // 15° off most of the time (beyond 2·5°), close a tenth of it.
         let theirs = |t: f64| {
-            if (t as u32) % 10 == 0 {
+            if (t as u32).is_multiple_of(10) {
                 ours(t)
             } else {
                 ours(t) + f64::to_radians(15.0)
