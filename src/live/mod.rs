@@ -7,6 +7,7 @@
 //! to send. [`run`] takes the link's URL and a shutdown future, so a test runs
 //! the whole program against a stand-in autopilot ([`standin`]).
 
+pub mod check;
 pub mod signing;
 pub mod store;
 
@@ -25,7 +26,9 @@ use tokio::time::Instant;
 
 use crate::config::Config;
 use crate::core::bridge::{Bridge, Event, Observer, Outgoing};
+use crate::core::check::{self as setup, ParamReader, Vehicle};
 use crate::core::citizen::{self, RateMonitor, SourceSwitch, StreamRequests};
+use crate::core::notices::{Notice, Severity};
 use crate::core::state::StateError;
 use crate::estimator::gps::GpsState;
 use signing::{LinkSigning, SigningError, Verdict};
@@ -187,6 +190,14 @@ pub struct LiveCore {
     sequence: u8,
     /// When packets dropped by the signature check were last reported (wall s).
     rejected_reported_s: Option<f64>,
+    /// Source-set outcomes already passed to the bridge.
+    source_sets_told: usize,
+    /// The vehicle type of the autopilot's heartbeat.
+    vehicle: Option<Vehicle>,
+    /// The setup check at connect, while it reads parameters; `checked`
+    /// once it has reported.
+    params: Option<ParamReader>,
+    checked: bool,
 }
 
 impl LiveCore {
@@ -208,6 +219,10 @@ impl LiveCore {
             link: LinkCounters::default(),
             sequence: 0,
             rejected_reported_s: None,
+            source_sets_told: 0,
+            vehicle: None,
+            params: None,
+            checked: false,
         }
     }
 
@@ -274,6 +289,13 @@ impl LiveCore {
         self.link_state = LinkState::Up;
         self.last_heard_s = wall_s;
         self.rates.count(msg.message_id());
+        if let MavMessage::HEARTBEAT(hb) = msg {
+            self.vehicle
+                .get_or_insert(Vehicle::from_mav_type(hb.mavtype));
+        }
+        if let Some(p) = self.params.as_mut() {
+            p.on_message(msg);
+        }
         if let MavMessage::COMMAND_ACK(a) = msg {
             let ours =
                 a.target_component == 0 || a.target_component == self.cfg.output.component_id;
@@ -318,10 +340,70 @@ impl LiveCore {
             s.poll(wall_s, target, &mut cmds);
         }
         self.source.poll(wall_s, target, &mut cmds);
+        let told = self.source_sets_told;
+        for &(_, set, acknowledged) in self.source.history.get(told..).unwrap_or(&[]) {
+            self.bridge.on_source_set(set, acknowledged);
+        }
+        self.source_sets_told = self.source.history.len();
         self.link.commands_sent += cmds.len() as u64;
         for c in cmds {
             self.push(c);
         }
+        self.poll_check(wall_s, target);
+    }
+
+    /// The setup check at connect: the same parameters and findings as
+    /// `magbridge check`, read alongside everything else, logged once and
+    /// the findings told to the ground station.
+    fn poll_check(&mut self, wall_s: f64, target: (u8, u8)) {
+        if self.checked {
+            return;
+        }
+        let (Some(firmware), Some(vehicle)) = (self.bridge.firmware(), self.vehicle) else {
+            return;
+        };
+        let cfg = &self.cfg;
+        let reader = self.params.get_or_insert_with(|| {
+            ParamReader::new(firmware, setup::wanted(firmware, vehicle, cfg))
+        });
+        let mut requests = Vec::new();
+        reader.poll(wall_s, target, &mut requests);
+        let done = reader.result().map(|p| (p, reader.answers));
+        for r in requests {
+            self.push(r);
+        }
+        let Some((params, answers)) = done else {
+            return;
+        };
+        self.checked = true;
+        self.params = None;
+        if answers == 0 && !params.is_empty() {
+            tracing::warn!(
+                "setup check: the autopilot answered none of {} parameter requests",
+                params.len()
+            );
+            return;
+        }
+        let lines = setup::findings(&params, firmware, vehicle, &self.cfg);
+        let findings = lines.iter().filter(|l| l.is_finding()).count();
+        for l in &lines {
+            if l.is_finding() {
+                tracing::warn!("setup check: {l}");
+                if let setup::Verdict::Set { to, .. } = &l.verdict {
+                    self.bridge.tell(Notice::new(
+                        Severity::Warning,
+                        format!("set {} = {to}", l.name),
+                    ));
+                }
+            } else {
+                tracing::info!("setup check: {l}");
+            }
+        }
+        tracing::info!(
+            "setup check: {} {}: {findings} to change (`magbridge check` prints the same)",
+            firmware.name(),
+            vehicle.name()
+        );
     }
 
     /// The periodic duties: link timeout, command retries, rate watch.
@@ -400,6 +482,7 @@ impl LiveCore {
             failed_saves: 0,
             state_fault: None,
             source_set: self.source.confirmed,
+            autopilot_following: self.bridge.autopilot_following(),
             rates_hz: self.rates.measured_hz,
         }
     }
@@ -609,6 +692,9 @@ pub struct Status {
     /// Why saving fails, while it does (`None` once a save succeeds again).
     pub state_fault: Option<String>,
     pub source_set: Option<u8>,
+    /// Whether the autopilot's yaw follows our heading after the switch to
+    /// the outage set (`None`: not judged, e.g. GPS healthy).
+    pub autopilot_following: Option<bool>,
     /// Measured RAW_IMU, ATTITUDE, GPS_RAW_INT, SYS_STATUS rates, Hz.
     pub rates_hz: [Option<f64>; 4],
 }
@@ -622,9 +708,9 @@ impl<T> Drop for TaskGuard<T> {
     }
 }
 
-type Conn = AsyncConnection<MavMessage>;
+pub(crate) type Conn = AsyncConnection<MavMessage>;
 
-async fn connect(url: &str) -> std::io::Result<Conn> {
+pub(crate) async fn connect(url: &str) -> std::io::Result<Conn> {
     let mut c = mavlink::connect_async::<MavMessage>(url).await?;
     // ArduPilot ports may speak v1; we send v2.
     c.set_allow_recv_any_version(true);
