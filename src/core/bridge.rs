@@ -685,6 +685,12 @@ impl Bridge {
             earth_field_ned_mgauss: earth_ned,
         };
         let mut compensated = self.model.predict(&x);
+        let predicted = self.model.predicted_variance_rad2(&x);
+        match self.readiness.at_input(compensated.heading_rad, predicted) {
+            Some(Ok(())) => tracing::info!(t_s = p.t_s, "model ready at this heading and attitude"),
+            Some(Err(why)) => tracing::warn!(t_s = p.t_s, "heading withheld: {why}"),
+            None => {}
+        }
         let gps = self.gps.state();
         let departure = earth_ned.and_then(|ned| {
             let cal = self.model.calibration();
@@ -726,7 +732,7 @@ impl Bridge {
         let trained = reference.is_some();
         let mut outcome_accepted = false;
         if let Some(reference) = reference {
-            if self.readiness.verdict().is_ok() {
+            if self.readiness.settled() {
                 self.ageing
                     .on_trained(p.t_s, &x, reference, self.model.as_ref());
                 self.fusion.set_growth_rad2_s(self.ageing.rate_rad2_s());

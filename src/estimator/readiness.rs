@@ -1,6 +1,23 @@
-//! Readiness: heading is sent only once the model has earned it — enough
-//! training samples, enough of the twelve 30° heading sectors, and recent
-//! prediction errors (pre-update innovations) small enough.
+//! Readiness: heading is sent only where the model has earned it — enough
+//! training samples, recent prediction errors (pre-update innovations) small
+//! enough, and, at the input of the moment, a predicted heading σ small
+//! enough.
+//!
+//! The σ is the model's own ([`Compensator::predicted_variance_rad2`]: its
+//! parameter covariance carried to the heading at this attitude and heading,
+//! plus the noise floor training measured). A model is ready for the
+//! headings and attitudes it has learned and not for others: a fixed wing
+//! that has seen its field at several bank angles knows its hard and soft
+//! iron long before it has flown every heading, and a copter that hovered
+//! facing one way knows nothing of the headings it has not faced. Both
+//! thresholds have hysteresis (a verdict, once passed, holds up to
+//! [`Readiness::HOLD_FACTOR`] times its threshold), so the output does not
+//! flicker on a value near one.
+//!
+//! Heading sectors are still counted, as a diagnostic; `min_sectors` is a
+//! rule only where a configuration asks for it (0 by default).
+//!
+//! [`Compensator::predicted_variance_rad2`]: crate::estimator::compensator::Compensator::predicted_variance_rad2
 
 use std::collections::VecDeque;
 use std::fmt;
@@ -15,7 +32,8 @@ use crate::estimator::config_check::{check_range, ConfigError};
 pub struct ReadinessConfig {
     /// Training samples needed before output.
     pub min_samples: u32,
-    /// Of the twelve 30° heading sectors, how many must have been trained.
+    /// Of the twelve 30° heading sectors, how many must have been trained
+    /// (0: none; the predicted σ decides where the model knows the heading).
     pub min_sectors: u8,
     /// Samples a sector needs to count as seen.
     pub samples_per_sector: u32,
@@ -23,16 +41,20 @@ pub struct ReadinessConfig {
     pub max_innovation_rms_deg: f64,
     /// How many recent innovations the RMS is taken over.
     pub window: u32,
+    /// The heading σ the model predicts at the current input must be below
+    /// this, degrees.
+    pub max_sigma_deg: f64,
 }
 
 impl Default for ReadinessConfig {
     fn default() -> Self {
         ReadinessConfig {
             min_samples: 150,
-            min_sectors: 8,
+            min_sectors: 0,
             samples_per_sector: 3,
             max_innovation_rms_deg: 5.0,
             window: 100,
+            max_sigma_deg: 3.0,
         }
     }
 }
@@ -58,6 +80,7 @@ impl ReadinessConfig {
             90.0,
         )?;
         check_range("readiness.window", self.window as f64, 1.0, 100_000.0)?;
+        check_range("readiness.max_sigma_deg", self.max_sigma_deg, 0.01, 180.0)?;
         Ok(())
     }
 }
@@ -75,14 +98,44 @@ pub struct Readiness {
     /// [`Readiness::HOLD_FACTOR`] times the threshold: a hard turn does not
     /// switch the output off and on.
     earned: bool,
+    /// The σ the model predicts at the newest input, radians; `None` before
+    /// any (kept in a saved state, so a restored model is judged at once).
+    #[serde(default)]
+    sigma_rad: Option<f64>,
+    /// Whether that σ passes, with the same hysteresis as `earned`.
+    #[serde(default)]
+    sigma_ok: bool,
+    /// Per heading sector, the running mean square of the pre-update
+    /// innovations, rad²: the model's error on samples before it learned
+    /// them (prequential), over the last [`SECTOR_WINDOW`] of the sector.
+    #[serde(default)]
+    sector_ms: [f64; SECTORS],
 }
 
-/// Why the model is not ready yet.
+/// Samples the per-sector mean square of the innovations is taken over.
+const SECTOR_WINDOW: u32 = 50;
+
+/// Why the model is not ready (yet, or at this input).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum NotReady {
-    Samples { have: u64, need: u32 },
-    Sectors { have: usize, need: u8 },
-    Innovation { rms_deg: f64, max_deg: f64 },
+    Samples {
+        have: u64,
+        need: u32,
+    },
+    Sectors {
+        have: usize,
+        need: u8,
+    },
+    Innovation {
+        rms_deg: f64,
+        max_deg: f64,
+    },
+    /// The model's predicted σ at the current heading and attitude is too
+    /// large: it has not learned enough here (or anywhere yet).
+    Uncertain {
+        sigma_deg: f64,
+        max_deg: f64,
+    },
 }
 
 impl fmt::Display for NotReady {
@@ -95,6 +148,11 @@ impl fmt::Display for NotReady {
             NotReady::Innovation { rms_deg, max_deg } => {
                 write!(f, "innovation RMS {rms_deg:.2}° above {max_deg:.2}°")
             }
+            NotReady::Uncertain { sigma_deg, max_deg } => write!(
+                f,
+                "predicted σ {sigma_deg:.2}° above {max_deg:.2}° at this heading and attitude \
+                 (not learned here)"
+            ),
         }
     }
 }
@@ -108,6 +166,9 @@ impl Readiness {
             recent: VecDeque::with_capacity(cfg.window as usize),
             sum_sq: 0.0,
             earned: false,
+            sigma_rad: None,
+            sigma_ok: false,
+            sector_ms: [0.0; SECTORS],
         }
     }
 
@@ -119,6 +180,8 @@ impl Readiness {
         self.samples += 1;
         let s = angle::sector(heading_rad, SECTORS);
         self.per_sector[s] = self.per_sector[s].saturating_add(1);
+        let n = self.per_sector[s].clamp(1, SECTOR_WINDOW);
+        self.sector_ms[s] += (innovation_rad * innovation_rad - self.sector_ms[s]) / f64::from(n);
         if self.recent.len() == self.cfg.window as usize {
             if let Some(old) = self.recent.pop_front() {
                 self.sum_sq -= old * old;
@@ -126,7 +189,51 @@ impl Readiness {
         }
         self.recent.push_back(innovation_rad);
         self.sum_sq += innovation_rad * innovation_rad;
-        self.earned = self.verdict().is_ok();
+        self.earned = self.learned().is_ok();
+    }
+
+    /// Judges the model at a new input, heading `heading_rad`, by the heading
+    /// variance it predicts there, rad² (NaN or negative counts as unknown:
+    /// not ready), or by the errors it made in that heading's sector before
+    /// learning them where those are larger: what a model's covariance does
+    /// not know (an error that depends on more than the model sees) shows
+    /// there. Returns the verdict when it changed, for the log.
+    pub fn at_input(
+        &mut self,
+        heading_rad: f64,
+        predicted_variance_rad2: f64,
+    ) -> Option<Result<(), NotReady>> {
+        let before = self.verdict();
+        let seen = if heading_rad.is_finite() {
+            let s = angle::sector(heading_rad, SECTORS);
+            (self.per_sector[s] >= self.cfg.samples_per_sector).then_some(self.sector_ms[s])
+        } else {
+            None
+        };
+        let var = predicted_variance_rad2.max(seen.unwrap_or(0.0));
+        let sigma = if predicted_variance_rad2 >= 0.0 && var.is_finite() {
+            var.sqrt()
+        } else {
+            f64::INFINITY
+        };
+        self.sigma_rad = Some(sigma);
+        self.sigma_ok = self.sigma_passes(sigma);
+        let after = self.verdict();
+        (after.is_ok() != before.is_ok()).then_some(after)
+    }
+
+    /// The σ the model predicts at the newest input, radians.
+    pub fn predicted_sigma_rad(&self) -> Option<f64> {
+        self.sigma_rad
+    }
+
+    fn sigma_passes(&self, sigma_rad: f64) -> bool {
+        let limit = if self.sigma_ok {
+            self.cfg.max_sigma_deg * Self::HOLD_FACTOR
+        } else {
+            self.cfg.max_sigma_deg
+        };
+        sigma_rad.to_degrees() <= limit
     }
 
     pub fn samples(&self) -> u64 {
@@ -153,7 +260,7 @@ impl Readiness {
 
     /// A saved readiness under the current thresholds: the window trimmed to
     /// `cfg.window`, non-finite innovations dropped and the running sum
-    /// recomputed (a file is input), `earned` re-judged.
+    /// recomputed (a file is input), `earned` and the σ re-judged.
     pub fn reconfigured(mut self, cfg: &ReadinessConfig) -> Self {
         self.cfg = cfg.clone();
         self.recent.retain(|v| v.is_finite());
@@ -161,12 +268,44 @@ impl Readiness {
             self.recent.pop_front();
         }
         self.sum_sq = self.recent.iter().map(|v| v * v).sum();
-        self.earned = self.verdict().is_ok();
+        self.earned = self.learned().is_ok();
+        for v in self.sector_ms.iter_mut() {
+            if !(v.is_finite() && *v >= 0.0) {
+                *v = 0.0;
+            }
+        }
+        self.sigma_rad = self.sigma_rad.filter(|s| !s.is_nan());
+        self.sigma_ok = self
+            .sigma_rad
+            .is_some_and(|s| s.to_degrees() <= cfg.max_sigma_deg);
         self
     }
 
-    /// `Ok` when ready, else the first reason it is not.
+    /// `Ok` when ready at the newest input, else the first reason it is not.
     pub fn verdict(&self) -> Result<(), NotReady> {
+        self.learned()?;
+        if !self.sigma_ok {
+            return Err(NotReady::Uncertain {
+                sigma_deg: self.sigma_rad.unwrap_or(f64::INFINITY).to_degrees(),
+                max_deg: self.cfg.max_sigma_deg,
+            });
+        }
+        Ok(())
+    }
+
+    /// The rules that do not depend on the input passed, and the model has
+    /// seen most of the heading circle (`SETTLED_SECTORS`): from then on,
+    /// how fast a frozen copy's error grows measures ageing, not a model
+    /// still learning headings it had not met.
+    pub fn settled(&self) -> bool {
+        self.learned().is_ok() && self.sectors_seen() >= Self::SETTLED_SECTORS
+    }
+
+    pub const SETTLED_SECTORS: usize = 8;
+
+    /// The rules that do not depend on the input: samples, sectors where
+    /// asked for, the innovations.
+    fn learned(&self) -> Result<(), NotReady> {
         if self.samples < self.cfg.min_samples as u64 {
             return Err(NotReady::Samples {
                 have: self.samples,
@@ -210,7 +349,12 @@ mod tests {
             samples_per_sector: 2,
             max_innovation_rms_deg: 2.0,
             window: 10,
+            max_sigma_deg: 3.0,
         }
+    }
+
+    fn var(sigma_deg: f64) -> f64 {
+        sigma_deg.to_radians().powi(2)
     }
 
     #[test]
@@ -232,6 +376,8 @@ mod tests {
         for _ in 0..10 {
             r.record(0.1, 1f64.to_radians());
         }
+        assert!(matches!(r.verdict(), Err(NotReady::Uncertain { .. })));
+        r.at_input(0.1, var(0.5));
         assert_eq!(r.verdict(), Ok(()));
         // Earned: a rougher stretch below 1.5 × the threshold keeps it.
         for _ in 0..10 {
@@ -242,5 +388,108 @@ mod tests {
             r.record(0.1, 3.2f64.to_radians());
         }
         assert!(matches!(r.verdict(), Err(NotReady::Innovation { .. })));
+    }
+
+    /// Trained with small innovations and no sector rule.
+    fn learned_everywhere_said() -> Readiness {
+        let mut r = Readiness::new(&ReadinessConfig {
+            min_sectors: 0,
+            ..cfg()
+        });
+        for _ in 0..24 {
+            r.record(0.1, 0.5f64.to_radians());
+        }
+        r
+    }
+
+    #[test]
+    fn given_a_trained_model_when_its_sigma_here_is_small_then_it_is_ready_whatever_the_sectors() {
+        let mut r = learned_everywhere_said();
+        assert_eq!(r.sectors_seen(), 1);
+        assert!(matches!(
+            r.verdict(),
+            Err(NotReady::Uncertain { sigma_deg, .. }) if sigma_deg.is_infinite()
+        ));
+        assert_eq!(r.at_input(0.1, var(1.0)), Some(Ok(())));
+        assert_eq!(r.verdict(), Ok(()));
+    }
+
+    #[test]
+    fn given_ready_when_the_vehicle_turns_where_the_model_has_not_been_then_heading_is_withheld_with_hysteresis(
+    ) {
+        let mut r = learned_everywhere_said();
+        r.at_input(0.1, var(1.0));
+        // Up to 1.5 × 3° it holds: no flicker on a σ near the threshold.
+        assert_eq!(r.at_input(0.1, var(4.0)), None);
+        assert_eq!(r.verdict(), Ok(()));
+        let change = r.at_input(0.1, var(4.6));
+        assert!(
+            matches!(change, Some(Err(NotReady::Uncertain { sigma_deg, max_deg: 3.0 }))
+                if (sigma_deg - 4.6).abs() < 1e-9),
+            "{change:?}"
+        );
+        let why = r.verdict().unwrap_err().to_string();
+        assert!(
+            why.contains("4.60°") && why.contains("not learned here"),
+            "{why}"
+        );
+        // Withheld, it must come back below the threshold itself.
+        assert_eq!(r.at_input(0.1, var(3.5)), None);
+        assert!(r.verdict().is_err());
+        assert_eq!(r.at_input(0.1, var(2.9)), Some(Ok(())));
+    }
+
+    #[test]
+    fn an_unknown_variance_is_not_ready_and_a_saved_sigma_is_judged_at_once() {
+        let mut r = learned_everywhere_said();
+        r.at_input(0.1, f64::NAN);
+        assert!(r.verdict().is_err());
+        r.at_input(0.1, -1.0);
+        assert!(r.verdict().is_err());
+        r.at_input(0.1, var(1.0));
+        let json = serde_json::to_string(&r).unwrap();
+        let back: Readiness = serde_json::from_str(&json).unwrap();
+        assert_eq!(back.reconfigured(&r.cfg).verdict(), Ok(()));
+        let stricter = ReadinessConfig {
+            max_sigma_deg: 0.5,
+            min_sectors: 0,
+            ..cfg()
+        };
+        assert!(r.clone().reconfigured(&stricter).verdict().is_err());
+    }
+
+    #[test]
+    fn a_state_saved_without_a_sigma_loads_and_waits_for_the_first_input() {
+        let r = learned_everywhere_said();
+        let mut value = serde_json::to_value(&r).unwrap();
+        let obj = value.as_object_mut().unwrap();
+        obj.remove("sigma_rad");
+        obj.remove("sigma_ok");
+        let mut back: Readiness = serde_json::from_value(value).unwrap();
+        assert!(back.verdict().is_err());
+        back.at_input(0.1, var(1.0));
+        assert_eq!(back.verdict(), Ok(()));
+    }
+
+    #[test]
+    fn given_a_confident_model_when_its_errors_in_this_sector_were_large_then_heading_is_withheld_there(
+    ) {
+        let mut r = learned_everywhere_said();
+        // Learned at 0.1 rad; in the sector at 100° it was 8° off before learning.
+        for _ in 0..10 {
+            r.record(100f64.to_radians(), 8f64.to_radians());
+        }
+        for _ in 0..90 {
+            r.record(0.1, 0.3f64.to_radians());
+        }
+        assert_eq!(r.at_input(0.1, var(0.5)), Some(Ok(())));
+        let change = r.at_input(100f64.to_radians(), var(0.5));
+        assert!(
+            matches!(change, Some(Err(NotReady::Uncertain { sigma_deg, .. }))
+                if (sigma_deg - 8.0).abs() < 0.01),
+            "{change:?}"
+        );
+        // A sector it has no errors in is judged by the model alone.
+        assert_eq!(r.at_input(-2.0, var(1.0)), Some(Ok(())));
     }
 }

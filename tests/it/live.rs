@@ -102,6 +102,9 @@ async fn no_acks_fall_back_and_a_silent_autopilot_is_reported_then_resumed() {
     let status_file = dir.path().join("status.json");
     let mut cfg = Config::embedded();
     cfg.state.status_file = Some(status_file.clone());
+    // Not ready within the 80 s: after the silence GPS is not trusted for
+    // 10 s, and a ready model would rightly send; this test is of the link.
+    cfg.readiness.min_samples = 100_000;
     let opts = StandinOptions {
         speed: 5.0,
         ack_intervals: false,

@@ -14,6 +14,7 @@ mod live;
 mod models;
 mod persistence;
 mod poisoning;
+mod readiness;
 mod replay;
 mod soak;
 mod tlog_reader;

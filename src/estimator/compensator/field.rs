@@ -278,6 +278,35 @@ impl FieldModel {
     /// The heading of the corrected field and its parameter variance, or
     /// `None` when the corrected field has no horizontal part to speak of.
     fn corrected_heading(&self, x: &CompInput, phi: &[f64; N]) -> Option<(f64, f64)> {
+        let (psi, spread) = self.heading_and_spread(x, phi)?;
+        Some((psi, spread * self.fit.leverage(phi)))
+    }
+
+    /// The heading's parameter variance at `x` as readiness needs it, rad²:
+    /// `Σᵣ gᵣ² σᵣ² · φᵀ(Λ − D)⁻¹φ`, with `D` the information the
+    /// magnetometer's own noise put into the field columns (`n σ²` each, `n`
+    /// the samples the fit holds, `σ²` the per-axis residual variance). A
+    /// vehicle that only ever faced one way has varied its field in the
+    /// other directions by noise alone, which least squares takes for
+    /// information; taken out, the heading it has not turned to is as
+    /// uncertain as the prior leaves it. `None` where the corrected field
+    /// has no horizontal part, or the input is not finite.
+    pub fn parameter_variance_rad2(&self, x: &CompInput) -> Option<f64> {
+        if !(Self::inputs_finite(x) && x.raw_heading_rad.is_finite()) {
+            return None;
+        }
+        let phi = regressors(&x.field_body_mgauss, x.current_a.unwrap_or(0.0));
+        let (_, spread) = self.heading_and_spread(x, &phi)?;
+        let held = self.fit.information()[3][3];
+        let noise = (0..3).map(|r| self.sigma2(r)).sum::<f64>() / 3.0;
+        let d = held * noise;
+        let var = spread * self.fit.leverage_without(&phi, &[d, d, d, 0.0, 0.0]);
+        var.is_finite().then_some(var)
+    }
+
+    /// The heading of the corrected field and `Σᵣ gᵣ² σᵣ²`, what a unit of
+    /// leverage makes of its variance.
+    fn heading_and_spread(&self, x: &CompInput, phi: &[f64; N]) -> Option<(f64, f64)> {
         let b: [f64; 3] = std::array::from_fn(|r| self.fit.output(r, phi));
         let [xh, yh, _] = heading::level_field(b, x.roll_rad, x.pitch_rad);
         let h2 = xh * xh + yh * yh;
@@ -290,15 +319,13 @@ impl FieldModel {
         let (sp, cp) = x.pitch_rad.sin_cos();
         let dxh = [cp, sr * sp, cr * sp];
         let dyh = [0.0, cr, -sr];
-        let lev = self.fit.leverage(phi);
-        let var: f64 = (0..3)
+        let spread: f64 = (0..3)
             .map(|r| {
                 let g = (yh * dxh[r] - xh * dyh[r]) / h2;
                 g * g * self.sigma2(r)
             })
-            .sum::<f64>()
-            * lev;
-        psi.is_finite().then_some((psi, var))
+            .sum();
+        psi.is_finite().then_some((psi, spread))
     }
 
     fn inputs_finite(x: &CompInput) -> bool {
@@ -415,6 +442,17 @@ impl Compensator for FieldModel {
         TrainOutcome {
             innovation_rad: nu,
             accepted: true,
+        }
+    }
+
+    /// The parameter share with the magnetometer's noise taken out of the
+    /// information (see [`FieldModel::parameter_variance_rad2`]), plus the
+    /// heading noise training measured; a uniform error where no heading
+    /// can be formed.
+    fn predicted_variance_rad2(&self, x: &CompInput) -> f64 {
+        match self.parameter_variance_rad2(x) {
+            Some(var) => var + self.heading_var.max(self.floor2()),
+            None => std::f64::consts::PI.powi(2) / 3.0,
         }
     }
 

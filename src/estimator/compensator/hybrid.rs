@@ -201,6 +201,20 @@ impl Compensator for Hybrid {
         }
     }
 
+    /// The residual net's, plus the field calibration's parameter share
+    /// under it: what the field fit does not know at this input the
+    /// residual net, trained on its output, has not seen either.
+    fn predicted_variance_rad2(&self, x: &CompInput) -> f64 {
+        let Some(xr) = self.residual_input(x) else {
+            return f64::INFINITY;
+        };
+        let field = self
+            .field
+            .parameter_variance_rad2(x)
+            .unwrap_or(std::f64::consts::PI.powi(2) / 3.0);
+        self.residual.predicted_variance_rad2(&xr) + field
+    }
+
     fn calibration(&self) -> Option<Calibration> {
         self.field.learned()
     }

@@ -130,6 +130,18 @@ pub trait Compensator: Send {
     /// GPS is healthy).
     fn train(&mut self, x: &CompInput, reference_rad: f64) -> TrainOutcome;
 
+    /// The heading variance the model predicts at `x` from what it has
+    /// learned, rad²: its parameter covariance carried to the heading
+    /// (`J P Jᵀ`, `J` the Jacobian of the heading with respect to the
+    /// parameters at this input) plus the noise floor training measured.
+    /// Readiness judges by it, input by input: small where the model has
+    /// learned, large where it has not been. It is `predict`'s variance
+    /// unless that blends in a fallback whose variance was only measured
+    /// where the model was trained.
+    fn predicted_variance_rad2(&self, x: &CompInput) -> f64 {
+        self.predict(x).variance_rad2
+    }
+
     /// What a model of the field has learned about the magnetometer; `None`
     /// for models of the heading alone.
     fn calibration(&self) -> Option<field::Calibration> {
@@ -312,6 +324,66 @@ mod tests {
             value["state"]["fit"]["info"][0][0] = serde_json::json!(-1.0);
             let bad: ModelState = serde_json::from_value(value).unwrap();
             assert!(matches!(restore(&cfg, bad), Err(RestoreError::Invalid(_))));
+        }
+    }
+
+    /// A level vehicle facing one way (±1° of yaw, 1 mG of field noise, hard
+    /// iron the model must learn) for 150 s at 10 Hz: the sample at `yaw`.
+    fn facing_one_way(
+        yaw: f64,
+        t_s: f64,
+        rng: &mut crate::estimator::rng::SplitMix64,
+    ) -> CompInput {
+        use crate::estimator::{angle, heading};
+        const NED: [f64; 3] = [240.0, 50.0, -520.0];
+        let b = heading::ned_to_body(NED, 0.0, 0.0, yaw);
+        let hard = [80.0, -60.0, 40.0];
+        let m: [f64; 3] = std::array::from_fn(|r| b[r] + hard[r] + rng.normal());
+        let decl = NED[1].atan2(NED[0]);
+        CompInput {
+            t_s,
+            raw_heading_rad: angle::wrap_pi(heading::magnetic_heading(m, 0.0, 0.0) + decl),
+            roll_rad: 0.0,
+            pitch_rad: 0.0,
+            field_body_mgauss: m,
+            current_a: None,
+            declination_rad: decl,
+            earth_field_ned_mgauss: Some(NED),
+        }
+    }
+
+    #[test]
+    fn given_a_model_trained_facing_one_way_then_its_predicted_sigma_is_small_there_and_large_where_it_has_not_been(
+    ) {
+        let mut rng = crate::estimator::rng::SplitMix64::new(1);
+        for &kind in ModelKind::ALL.iter().filter(|k| **k != ModelKind::Raw) {
+            let mut c = build(&CompensatorConfig {
+                model: kind,
+                ..Default::default()
+            });
+            for k in 0..1500 {
+                let yaw = 0.3 + 0.02 * rng.normal();
+                c.train(&facing_one_way(yaw, k as f64 * 0.1, &mut rng), yaw);
+            }
+            let sigma_deg = |off_deg: f64, rng: &mut crate::estimator::rng::SplitMix64| {
+                let x = facing_one_way(0.3 + off_deg.to_radians(), 150.0, rng);
+                c.predicted_variance_rad2(&x).sqrt().to_degrees()
+            };
+            let here = sigma_deg(0.0, &mut rng);
+            assert!(
+                here < 1.0,
+                "{}: σ {here:.2}° where it was trained",
+                c.name()
+            );
+            // Past 1.5 × readiness's 3°: heading withheld there.
+            for off in [90.0, 180.0, -90.0] {
+                let there = sigma_deg(off, &mut rng);
+                assert!(
+                    there > 4.5,
+                    "{}: σ {there:.2}° at {off}° from where it was trained",
+                    c.name()
+                );
+            }
         }
     }
 }

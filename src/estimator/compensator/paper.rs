@@ -939,6 +939,13 @@ impl PaperNet {
     /// Raw heading → `(net_output, H P Hᵀ)`, with `H` the Jacobian of the
     /// blended output near the seam.
     fn output_with_variance(&self, m: f64) -> (f64, f64) {
+        let (y, hph, _) = self.output_with_spreads(m);
+        (y, hph)
+    }
+
+    /// [`PaperNet::output_with_variance`] and `H Hᵀ`, what `H P₀ Hᵀ` (the
+    /// variance of an untrained net, `P₀ = p0 I`) is made of.
+    fn output_with_spreads(&self, m: f64) -> (f64, f64, f64) {
         let n = self.n();
         let s = self.cfg.hidden;
         let mut h_buf = [0.0; MAX_WEIGHTS];
@@ -956,7 +963,7 @@ impl PaperNet {
             }
         }
         sym_mat_vec(&self.p, n, h, ph);
-        (y, dot(h, ph).max(0.0))
+        (y, dot(h, ph).max(0.0), dot(h, h))
     }
 
     /// `R̂ ← R̂ + α (ν² − H P Hᵀ − R̂)`: innovation-based adaptive estimation
@@ -1015,6 +1022,22 @@ impl Compensator for PaperNet {
             heading_rad: self.blend(m, y, c),
             variance_rad2: c * var_net + (1.0 - c) * self.fallback_var.max(floor),
         }
+    }
+
+    /// The net's own `H P Hᵀ + max(R̂, floor)` where it has been trained
+    /// (the blend's weight `c`), and an untrained net's `H P₀ Hᵀ` where not:
+    /// there the fallback's variance, measured only where the vehicle was,
+    /// says nothing of the heading-dependent error, and sigmoids trained
+    /// elsewhere shrink `P` here too without having seen this heading.
+    fn predicted_variance_rad2(&self, x: &CompInput) -> f64 {
+        let m = x.raw_heading_rad;
+        if !m.is_finite() {
+            return f64::INFINITY;
+        }
+        let (_, hph, hh) = self.output_with_spreads(m);
+        let var_net = hph + self.innovation_var.max(self.cfg.variance_floor_rad2());
+        let c = self.confidence(m).clamp(0.0, 1.0);
+        c * var_net + (1.0 - c) * var_net.max(self.cfg.p0 * hh)
     }
 
     /// One new sample, then the revisits. A non-finite heading or reference

@@ -173,6 +173,47 @@ impl Wls {
         dot(&z, &z)
     }
 
+    /// `φᵀ (Λ − D)⁻¹ φ`, the leverage with the diagonal `remove` taken out of
+    /// the information first: the information that noise in the regressors
+    /// themselves put there, which says nothing about the parameters (a
+    /// direction the regressors only vary in by noise looks learned to
+    /// least squares). Where `Λ − D` would not stay positive definite, `D`
+    /// is halved until it does, and then halved once more, so that at least
+    /// half of the weakest direction's information is left; `Λ` alone where
+    /// nothing of `D` can be taken out. Not below [`Wls::leverage`].
+    pub fn leverage_without(&self, phi: &[f64; N], remove: &[f64; N]) -> f64 {
+        let plain = self.leverage(phi);
+        if !remove.iter().all(|v| v.is_finite() && *v >= 0.0) {
+            return plain;
+        }
+        let mut scale = 1.0;
+        for _ in 0..40 {
+            let mut info = self.info;
+            for (i, row) in info.iter_mut().enumerate() {
+                row[i] -= scale * remove[i];
+            }
+            if cholesky(&info).is_some() {
+                if scale < 1.0 {
+                    for (i, row) in info.iter_mut().enumerate() {
+                        row[i] += 0.5 * scale * remove[i];
+                    }
+                }
+                let Some(l) = cholesky(&info) else {
+                    return plain;
+                };
+                let z = forward(&l, phi);
+                let lev = dot(&z, &z);
+                return if lev.is_finite() {
+                    lev.max(plain)
+                } else {
+                    plain
+                };
+            }
+            scale *= 0.5;
+        }
+        plain
+    }
+
     /// `Λ⁻¹`, symmetric (for tests and reports; not on the hot path).
     pub fn covariance(&self) -> [[f64; N]; N] {
         let mut p = [[0.0; N]; N];
