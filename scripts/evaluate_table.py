@@ -3,7 +3,8 @@
 one row per log, one column per model, each cell "sent RMS (outage RMS)" in
 degrees, the sent figure (what the autopilot would have received, scored from
 the sent messages) first; "-" where the model never became ready in the window.
-The last column gives the default model's share within 1 sigma / 2 sigma.
+The last columns give the default model's share within 1 sigma / 2 sigma and
+the seconds from the first record until it was first ready ("-": never).
 
 usage: python3 scripts/evaluate_table.py LOG... [--models a,b,...]
            [--json-in EVAL.json] [--write docs/accuracy.md [--section NAME]]
@@ -66,8 +67,9 @@ def table(rows, names):
             return "- (%s)" % o
         return "%.2f (%s)" % (r["sent_rms"], o)
 
-    out = ["| log | window (s) | " + " | ".join(names) + " | %s within 1σ / 2σ |" % DEFAULT,
-           "|---|---|" + "---|" * len(names) + "---|"]
+    out = ["| log | window (s) | " + " | ".join(names)
+           + " | %s within 1σ / 2σ | %s ready after (s) |" % (DEFAULT, DEFAULT),
+           "|---|---|" + "---|" * len(names) + "---|---|"]
     for log, d in by_log.items():
         any_row = next(iter(d.values()))
         win = ", ".join("%.0f–%.0f" % (a, b) for a, b in any_row["outages"])
@@ -77,8 +79,12 @@ def table(rows, names):
         cov = "-"
         if dr and dr.get("within_1sigma") is not None:
             cov = "%.0f %% / %.0f %%" % (100 * dr["within_1sigma"], 100 * dr["within_2sigma"])
+        ready = "-"
+        if dr and dr.get("time_to_ready_s") is not None:
+            ready = "%.0f" % dr["time_to_ready_s"]
         label = os.path.basename(os.path.dirname(log)) + "/" + os.path.basename(log)
-        out.append("| %s | %s | %s | %s |" % (label, win, " | ".join(cell(d.get(m)) for m in names), cov))
+        out.append("| %s | %s | %s | %s | %s |"
+                   % (label, win, " | ".join(cell(d.get(m)) for m in names), cov, ready))
     return "\n".join(out) + "\n"
 
 

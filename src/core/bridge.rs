@@ -685,8 +685,8 @@ impl Bridge {
             earth_field_ned_mgauss: earth_ned,
         };
         let mut compensated = self.model.predict(&x);
-        let predicted = self.model.predicted_variance_rad2(&x);
-        match self.readiness.at_input(compensated.heading_rad, predicted) {
+        let predicted = self.model.predicted_uncertainty(&x);
+        match self.readiness.at_input(compensated.heading_rad, &predicted) {
             Some(Ok(())) => tracing::info!(t_s = p.t_s, "model ready at this heading and attitude"),
             Some(Err(why)) => tracing::warn!(t_s = p.t_s, "heading withheld: {why}"),
             None => {}

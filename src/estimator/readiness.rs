@@ -1,11 +1,14 @@
 //! Readiness: heading is sent only where the model has earned it — enough
 //! training samples, recent prediction errors (pre-update innovations) small
-//! enough, and, at the input of the moment, a predicted heading σ small
-//! enough.
+//! enough, and, at the input of the moment, a small enough σ of what the
+//! model does not know, and small enough errors made at that heading before
+//! learning them.
 //!
-//! The σ is the model's own ([`Compensator::predicted_variance_rad2`]: its
-//! parameter covariance carried to the heading at this attitude and heading,
-//! plus the noise floor training measured). A model is ready for the
+//! The σ is the model's own ([`Compensator::predicted_uncertainty`]: its
+//! parameter covariance carried to the heading at this attitude and heading);
+//! the noise is the innovations' to judge, over the recent window and, per
+//! heading sector, prequentially: the errors made on samples before learning
+//! them, which show an error that depends on more than the model sees. A model is ready for the
 //! headings and attitudes it has learned and not for others: a fixed wing
 //! that has seen its field at several bank angles knows its hard and soft
 //! iron long before it has flown every heading, and a copter that hovered
@@ -17,12 +20,13 @@
 //! Heading sectors are still counted, as a diagnostic; `min_sectors` is a
 //! rule only where a configuration asks for it (0 by default).
 //!
-//! [`Compensator::predicted_variance_rad2`]: crate::estimator::compensator::Compensator::predicted_variance_rad2
+//! [`Compensator::predicted_uncertainty`]: crate::estimator::compensator::Compensator::predicted_uncertainty
 
 use std::collections::VecDeque;
 use std::fmt;
 
 use crate::estimator::angle;
+use crate::estimator::compensator::Uncertainty;
 use serde::{Deserialize, Serialize};
 
 use crate::estimator::config_check::{check_range, ConfigError};
@@ -110,10 +114,41 @@ pub struct Readiness {
     /// them (prequential), over the last [`SECTOR_WINDOW`] of the sector.
     #[serde(default)]
     sector_ms: [f64; SECTORS],
+    /// That RMS in the newest input's sector, radians (`None`: too few
+    /// samples there), and whether it passes, with hysteresis.
+    #[serde(default)]
+    sector_rms_rad: Option<f64>,
+    #[serde(default = "yes")]
+    sector_ok: bool,
+    /// Inputs in a row that passed both, and whether the input rules hold
+    /// (passed `RESUME_AFTER_INPUTS` times in a row, and since).
+    #[serde(default)]
+    streak: u32,
+    #[serde(default)]
+    input_ok: bool,
+}
+
+/// Inputs in a row that must pass before a withheld heading resumes.
+const RESUME_AFTER_INPUTS: u32 = 20;
+
+fn yes() -> bool {
+    true
 }
 
 /// Samples the per-sector mean square of the innovations is taken over.
 const SECTOR_WINDOW: u32 = 50;
+
+/// Whether `value_rad` passes `max_deg`: up to [`Readiness::HOLD_FACTOR`]
+/// times it once it passed (`held`), so a value near the threshold does not
+/// switch the output off and on.
+fn passes(value_rad: f64, max_deg: f64, held: bool) -> bool {
+    let limit = if held {
+        max_deg * Readiness::HOLD_FACTOR
+    } else {
+        max_deg
+    };
+    value_rad.to_degrees() <= limit
+}
 
 /// Why the model is not ready (yet, or at this input).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -130,11 +165,23 @@ pub enum NotReady {
         rms_deg: f64,
         max_deg: f64,
     },
-    /// The model's predicted σ at the current heading and attitude is too
-    /// large: it has not learned enough here (or anywhere yet).
+    /// The σ of what the model does not know (its parameters' share) at
+    /// the current heading and attitude is too large: it has not learned
+    /// enough here (or anywhere yet).
     Uncertain {
         sigma_deg: f64,
         max_deg: f64,
+    },
+    /// In the current heading's sector, the model's errors before learning
+    /// the samples were too large.
+    SectorInnovation {
+        rms_deg: f64,
+        max_deg: f64,
+    },
+    /// The input passes again, but not yet for long enough.
+    Resuming {
+        have: u32,
+        need: u32,
     },
 }
 
@@ -153,6 +200,16 @@ impl fmt::Display for NotReady {
                 "predicted σ {sigma_deg:.2}° above {max_deg:.2}° at this heading and attitude \
                  (not learned here)"
             ),
+            NotReady::Resuming { have, need } => {
+                write!(
+                    f,
+                    "{have} of {need} samples in a row where the model knows the heading"
+                )
+            }
+            NotReady::SectorInnovation { rms_deg, max_deg } => write!(
+                f,
+                "errors at this heading before learning, RMS {rms_deg:.2}°, above {max_deg:.2}°"
+            ),
         }
     }
 }
@@ -169,6 +226,10 @@ impl Readiness {
             sigma_rad: None,
             sigma_ok: false,
             sector_ms: [0.0; SECTORS],
+            sector_rms_rad: None,
+            sector_ok: true,
+            streak: 0,
+            input_ok: false,
         }
     }
 
@@ -192,32 +253,48 @@ impl Readiness {
         self.earned = self.learned().is_ok();
     }
 
-    /// Judges the model at a new input, heading `heading_rad`, by the heading
-    /// variance it predicts there, rad² (NaN or negative counts as unknown:
-    /// not ready), or by the errors it made in that heading's sector before
-    /// learning them where those are larger: what a model's covariance does
-    /// not know (an error that depends on more than the model sees) shows
-    /// there. Returns the verdict when it changed, for the log.
+    /// Judges the model at a new input, heading `heading_rad`, by what it
+    /// predicts of its uncertainty there: the parameters' share (NaN or
+    /// negative counts as unknown: not ready) against `max_sigma_deg`, and
+    /// the errors it made in that heading's sector before learning them
+    /// against `max_innovation_rms_deg`: an error that depends on more than
+    /// the model sees shows there and not in its covariance. Returns the
+    /// verdict when it changed, for the log.
     pub fn at_input(
         &mut self,
         heading_rad: f64,
-        predicted_variance_rad2: f64,
+        predicted: &Uncertainty,
     ) -> Option<Result<(), NotReady>> {
         let before = self.verdict();
-        let seen = if heading_rad.is_finite() {
-            let s = angle::sector(heading_rad, SECTORS);
-            (self.per_sector[s] >= self.cfg.samples_per_sector).then_some(self.sector_ms[s])
-        } else {
-            None
-        };
-        let var = predicted_variance_rad2.max(seen.unwrap_or(0.0));
-        let sigma = if predicted_variance_rad2 >= 0.0 && var.is_finite() {
-            var.sqrt()
+        let p = predicted.parameter_rad2;
+        let sigma = if p >= 0.0 && p.is_finite() {
+            p.sqrt()
         } else {
             f64::INFINITY
         };
         self.sigma_rad = Some(sigma);
-        self.sigma_ok = self.sigma_passes(sigma);
+        self.sector_rms_rad = if heading_rad.is_finite() {
+            let s = angle::sector(heading_rad, SECTORS);
+            (self.per_sector[s] >= self.cfg.samples_per_sector)
+                .then(|| self.sector_ms[s].max(0.0).sqrt())
+        } else {
+            None
+        };
+        let held = self.input_ok;
+        self.sigma_ok = passes(sigma, self.cfg.max_sigma_deg, held);
+        self.sector_ok = self
+            .sector_rms_rad
+            .is_none_or(|rms| passes(rms, self.cfg.max_innovation_rms_deg, held));
+        // Withheld, the input must pass for a while before heading resumes:
+        // a vehicle crossing in and out of what the model knows would
+        // otherwise restart the output on every pass.
+        let both = self.sigma_ok && self.sector_ok;
+        self.streak = if both {
+            self.streak.saturating_add(1)
+        } else {
+            0
+        };
+        self.input_ok = both && (held || self.streak >= RESUME_AFTER_INPUTS);
         let after = self.verdict();
         (after.is_ok() != before.is_ok()).then_some(after)
     }
@@ -225,15 +302,6 @@ impl Readiness {
     /// The σ the model predicts at the newest input, radians.
     pub fn predicted_sigma_rad(&self) -> Option<f64> {
         self.sigma_rad
-    }
-
-    fn sigma_passes(&self, sigma_rad: f64) -> bool {
-        let limit = if self.sigma_ok {
-            self.cfg.max_sigma_deg * Self::HOLD_FACTOR
-        } else {
-            self.cfg.max_sigma_deg
-        };
-        sigma_rad.to_degrees() <= limit
     }
 
     pub fn samples(&self) -> u64 {
@@ -278,6 +346,12 @@ impl Readiness {
         self.sigma_ok = self
             .sigma_rad
             .is_some_and(|s| s.to_degrees() <= cfg.max_sigma_deg);
+        self.sector_rms_rad = self.sector_rms_rad.filter(|s| !s.is_nan());
+        self.sector_ok = self
+            .sector_rms_rad
+            .is_none_or(|s| s.to_degrees() <= cfg.max_innovation_rms_deg);
+        // A saved model that passed is judged at once, not after a streak.
+        self.input_ok = self.sigma_ok && self.sector_ok;
         self
     }
 
@@ -288,6 +362,18 @@ impl Readiness {
             return Err(NotReady::Uncertain {
                 sigma_deg: self.sigma_rad.unwrap_or(f64::INFINITY).to_degrees(),
                 max_deg: self.cfg.max_sigma_deg,
+            });
+        }
+        if !self.sector_ok {
+            return Err(NotReady::SectorInnovation {
+                rms_deg: self.sector_rms_rad.unwrap_or(f64::INFINITY).to_degrees(),
+                max_deg: self.cfg.max_innovation_rms_deg,
+            });
+        }
+        if !self.input_ok {
+            return Err(NotReady::Resuming {
+                have: self.streak,
+                need: RESUME_AFTER_INPUTS,
             });
         }
         Ok(())
@@ -353,8 +439,24 @@ mod tests {
         }
     }
 
-    fn var(sigma_deg: f64) -> f64 {
-        sigma_deg.to_radians().powi(2)
+    fn raw_unc(parameter_rad2: f64) -> Uncertainty {
+        Uncertainty {
+            parameter_rad2,
+            noise_rad2: 1f64.to_radians().powi(2),
+        }
+    }
+
+    /// A model whose parameters leave `sigma_deg` here.
+    fn unc(sigma_deg: f64) -> Uncertainty {
+        raw_unc(sigma_deg.to_radians().powi(2))
+    }
+
+    /// The same input, as many times as a withheld heading needs to resume;
+    /// the last change of verdict.
+    fn settle(r: &mut Readiness, heading_rad: f64, sigma_deg: f64) -> Option<Result<(), NotReady>> {
+        (0..RESUME_AFTER_INPUTS)
+            .filter_map(|_| r.at_input(heading_rad, &unc(sigma_deg)))
+            .last()
     }
 
     #[test]
@@ -377,7 +479,7 @@ mod tests {
             r.record(0.1, 1f64.to_radians());
         }
         assert!(matches!(r.verdict(), Err(NotReady::Uncertain { .. })));
-        r.at_input(0.1, var(0.5));
+        settle(&mut r, 0.1, 0.5);
         assert_eq!(r.verdict(), Ok(()));
         // Earned: a rougher stretch below 1.5 × the threshold keeps it.
         for _ in 0..10 {
@@ -410,7 +512,16 @@ mod tests {
             r.verdict(),
             Err(NotReady::Uncertain { sigma_deg, .. }) if sigma_deg.is_infinite()
         ));
-        assert_eq!(r.at_input(0.1, var(1.0)), Some(Ok(())));
+        assert_eq!(
+            r.at_input(0.1, &unc(1.0)),
+            None,
+            "not at the first input: it must hold"
+        );
+        assert!(matches!(
+            r.verdict(),
+            Err(NotReady::Resuming { have: 1, need: 20 })
+        ));
+        assert_eq!(settle(&mut r, 0.1, 1.0), Some(Ok(())));
         assert_eq!(r.verdict(), Ok(()));
     }
 
@@ -418,11 +529,11 @@ mod tests {
     fn given_ready_when_the_vehicle_turns_where_the_model_has_not_been_then_heading_is_withheld_with_hysteresis(
     ) {
         let mut r = learned_everywhere_said();
-        r.at_input(0.1, var(1.0));
+        settle(&mut r, 0.1, 1.0);
         // Up to 1.5 × 3° it holds: no flicker on a σ near the threshold.
-        assert_eq!(r.at_input(0.1, var(4.0)), None);
+        assert_eq!(r.at_input(0.1, &unc(4.0)), None);
         assert_eq!(r.verdict(), Ok(()));
-        let change = r.at_input(0.1, var(4.6));
+        let change = r.at_input(0.1, &unc(4.6));
         assert!(
             matches!(change, Some(Err(NotReady::Uncertain { sigma_deg, max_deg: 3.0 }))
                 if (sigma_deg - 4.6).abs() < 1e-9),
@@ -434,19 +545,26 @@ mod tests {
             "{why}"
         );
         // Withheld, it must come back below the threshold itself.
-        assert_eq!(r.at_input(0.1, var(3.5)), None);
+        assert_eq!(r.at_input(0.1, &unc(3.5)), None);
         assert!(r.verdict().is_err());
-        assert_eq!(r.at_input(0.1, var(2.9)), Some(Ok(())));
+        // ... and stay below it for a while: one good input between bad ones
+        // does not restart the output.
+        for _ in 0..5 {
+            assert_eq!(r.at_input(0.1, &unc(2.9)), None);
+            assert_eq!(r.at_input(0.1, &unc(3.5)), None);
+        }
+        assert_eq!(settle(&mut r, 0.1, 2.9), Some(Ok(())));
     }
 
     #[test]
     fn an_unknown_variance_is_not_ready_and_a_saved_sigma_is_judged_at_once() {
         let mut r = learned_everywhere_said();
-        r.at_input(0.1, f64::NAN);
+        r.at_input(0.1, &raw_unc(f64::NAN));
         assert!(r.verdict().is_err());
-        r.at_input(0.1, -1.0);
+        r.at_input(0.1, &raw_unc(-1.0));
         assert!(r.verdict().is_err());
-        r.at_input(0.1, var(1.0));
+        settle(&mut r, 0.1, 1.0);
+        assert_eq!(r.verdict(), Ok(()));
         let json = serde_json::to_string(&r).unwrap();
         let back: Readiness = serde_json::from_str(&json).unwrap();
         assert_eq!(back.reconfigured(&r.cfg).verdict(), Ok(()));
@@ -467,7 +585,7 @@ mod tests {
         obj.remove("sigma_ok");
         let mut back: Readiness = serde_json::from_value(value).unwrap();
         assert!(back.verdict().is_err());
-        back.at_input(0.1, var(1.0));
+        settle(&mut back, 0.1, 1.0);
         assert_eq!(back.verdict(), Ok(()));
     }
 
@@ -482,14 +600,16 @@ mod tests {
         for _ in 0..90 {
             r.record(0.1, 0.3f64.to_radians());
         }
-        assert_eq!(r.at_input(0.1, var(0.5)), Some(Ok(())));
-        let change = r.at_input(100f64.to_radians(), var(0.5));
+        assert_eq!(settle(&mut r, 0.1, 0.5), Some(Ok(())));
+        let change = r.at_input(100f64.to_radians(), &unc(0.5));
         assert!(
-            matches!(change, Some(Err(NotReady::Uncertain { sigma_deg, .. }))
-                if (sigma_deg - 8.0).abs() < 0.01),
+            matches!(change, Some(Err(NotReady::SectorInnovation { rms_deg, max_deg: 2.0 }))
+                if (rms_deg - 8.0).abs() < 0.01),
             "{change:?}"
         );
+        let why = r.verdict().unwrap_err().to_string();
+        assert!(why.contains("before learning"), "{why}");
         // A sector it has no errors in is judged by the model alone.
-        assert_eq!(r.at_input(-2.0, var(1.0)), Some(Ok(())));
+        assert_eq!(settle(&mut r, -2.0, 1.0), Some(Ok(())));
     }
 }

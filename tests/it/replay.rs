@@ -42,6 +42,10 @@ const GOLDEN: &[(&str, u64, u64, u64, u64, u64, u64)] = &[
     ),
     ("car-loop_seed1.tlog", 25200, 0, 0, 6000, 5899, 0),
     ("car-loop_seed2_gpsloss.tlog", 25200, 0, 0, 6000, 4899, 1000),
+    // The codelever copter sat 100 s facing one way, so the model is ready
+    // at that heading; its first GPS loss (125–136 s) comes as it takes off
+    // and sends 74 headings (2.7° RMS against 9.5° raw) before the errors
+    // in the sectors it turns to withhold the rest.
     (
         "codelever_copter_2013-10-13_1658.tlog",
         16187,
@@ -49,7 +53,7 @@ const GOLDEN: &[(&str, u64, u64, u64, u64, u64, u64)] = &[
         0,
         662,
         404,
-        0,
+        74,
     ),
     (
         "codelever_copter_2013-10-13_1831.tlog",

@@ -23,7 +23,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::wls::{Wls, N};
-use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome};
+use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome, Uncertainty};
 use crate::estimator::angle;
 use crate::estimator::config_check::{ConfigError, Section};
 
@@ -174,6 +174,24 @@ impl Compensator for DeviationCurve {
         Estimate {
             heading_rad: angle::wrap_pi(m + self.fit.output(0, &phi)),
             variance_rad2: var.max(self.cfg.sigma_floor_deg.to_radians().powi(2)),
+        }
+    }
+
+    /// `σ² φᵀΛ⁻¹φ` for the coefficients, `σ²` the noise.
+    fn predicted_uncertainty(&self, x: &CompInput) -> Uncertainty {
+        let m = x.raw_heading_rad;
+        if !m.is_finite() {
+            return Uncertainty {
+                parameter_rad2: f64::INFINITY,
+                noise_rad2: 0.0,
+            };
+        }
+        let phi = regressors(m);
+        Uncertainty {
+            parameter_rad2: self.sigma2() * self.fit.leverage(&phi),
+            noise_rad2: self
+                .sigma2()
+                .max(self.cfg.sigma_floor_deg.to_radians().powi(2)),
         }
     }
 

@@ -50,7 +50,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::wls::{Wls, N};
-use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome};
+use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome, Uncertainty};
 use crate::estimator::angle;
 use crate::estimator::config_check::{ConfigError, Section};
 use crate::estimator::heading;
@@ -446,13 +446,15 @@ impl Compensator for FieldModel {
     }
 
     /// The parameter share with the magnetometer's noise taken out of the
-    /// information (see [`FieldModel::parameter_variance_rad2`]), plus the
-    /// heading noise training measured; a uniform error where no heading
-    /// can be formed.
-    fn predicted_variance_rad2(&self, x: &CompInput) -> f64 {
-        match self.parameter_variance_rad2(x) {
-            Some(var) => var + self.heading_var.max(self.floor2()),
-            None => std::f64::consts::PI.powi(2) / 3.0,
+    /// information (see [`FieldModel::parameter_variance_rad2`]; a uniform
+    /// error where no heading can be formed), and the heading noise
+    /// training measured.
+    fn predicted_uncertainty(&self, x: &CompInput) -> Uncertainty {
+        Uncertainty {
+            parameter_rad2: self
+                .parameter_variance_rad2(x)
+                .unwrap_or(std::f64::consts::PI.powi(2) / 3.0),
+            noise_rad2: self.heading_var.max(self.floor2()),
         }
     }
 

@@ -29,7 +29,7 @@ use serde::{Deserialize, Serialize};
 
 use super::field::{Calibration, FieldModel};
 use super::{CompInput, Compensator, Estimate, ModelState, RestoreError, TrainOutcome};
-use super::{CompensatorConfig, ModelKind};
+use super::{CompensatorConfig, ModelKind, Uncertainty};
 use crate::estimator::angle;
 use crate::estimator::config_check::ConfigError;
 
@@ -204,15 +204,22 @@ impl Compensator for Hybrid {
     /// The residual net's, plus the field calibration's parameter share
     /// under it: what the field fit does not know at this input the
     /// residual net, trained on its output, has not seen either.
-    fn predicted_variance_rad2(&self, x: &CompInput) -> f64 {
+    fn predicted_uncertainty(&self, x: &CompInput) -> Uncertainty {
         let Some(xr) = self.residual_input(x) else {
-            return f64::INFINITY;
+            return Uncertainty {
+                parameter_rad2: f64::INFINITY,
+                noise_rad2: 0.0,
+            };
         };
         let field = self
             .field
             .parameter_variance_rad2(x)
             .unwrap_or(std::f64::consts::PI.powi(2) / 3.0);
-        self.residual.predicted_variance_rad2(&xr) + field
+        let r = self.residual.predicted_uncertainty(&xr);
+        Uncertainty {
+            parameter_rad2: r.parameter_rad2 + field,
+            noise_rad2: r.noise_rad2,
+        }
     }
 
     fn calibration(&self) -> Option<Calibration> {

@@ -109,6 +109,24 @@ pub struct Estimate {
     pub variance_rad2: f64,
 }
 
+/// What a model predicts of its heading's error at one input, rad².
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Uncertainty {
+    /// What the model does not know here: its parameter covariance carried
+    /// to the heading (`J P Jᵀ`).
+    pub parameter_rad2: f64,
+    /// What it cannot know: the noise floor its training measured (the
+    /// reference's noise, interference it does not model).
+    pub noise_rad2: f64,
+}
+
+impl Uncertainty {
+    /// The heading variance predicted: both parts.
+    pub fn variance_rad2(&self) -> f64 {
+        self.parameter_rad2 + self.noise_rad2
+    }
+}
+
 /// What one training step did.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TrainOutcome {
@@ -131,15 +149,17 @@ pub trait Compensator: Send {
     fn train(&mut self, x: &CompInput, reference_rad: f64) -> TrainOutcome;
 
     /// The heading variance the model predicts at `x` from what it has
-    /// learned, rad²: its parameter covariance carried to the heading
-    /// (`J P Jᵀ`, `J` the Jacobian of the heading with respect to the
-    /// parameters at this input) plus the noise floor training measured.
-    /// Readiness judges by it, input by input: small where the model has
-    /// learned, large where it has not been. It is `predict`'s variance
-    /// unless that blends in a fallback whose variance was only measured
-    /// where the model was trained.
-    fn predicted_variance_rad2(&self, x: &CompInput) -> f64 {
-        self.predict(x).variance_rad2
+    /// learned, in its two parts: its parameter covariance carried to the
+    /// heading (`J P Jᵀ`, `J` the Jacobian of the heading with respect to the
+    /// parameters at this input), and the noise floor training measured.
+    /// Readiness judges by the first, input by input: small where the model
+    /// has learned, large where it has not been. The default takes all of
+    /// `predict`'s variance as the parameters' share.
+    fn predicted_uncertainty(&self, x: &CompInput) -> Uncertainty {
+        Uncertainty {
+            parameter_rad2: self.predict(x).variance_rad2,
+            noise_rad2: 0.0,
+        }
     }
 
     /// What a model of the field has learned about the magnetometer; `None`
@@ -367,7 +387,10 @@ mod tests {
             }
             let sigma_deg = |off_deg: f64, rng: &mut crate::estimator::rng::SplitMix64| {
                 let x = facing_one_way(0.3 + off_deg.to_radians(), 150.0, rng);
-                c.predicted_variance_rad2(&x).sqrt().to_degrees()
+                c.predicted_uncertainty(&x)
+                    .parameter_rad2
+                    .sqrt()
+                    .to_degrees()
             };
             let here = sigma_deg(0.0, &mut rng);
             assert!(

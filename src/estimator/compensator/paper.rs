@@ -130,7 +130,7 @@
 use serde::{Deserialize, Serialize};
 use std::f64::consts::{PI, TAU};
 
-use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome};
+use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome, Uncertainty};
 use crate::estimator::angle;
 use crate::estimator::config_check::{ConfigError, Section};
 use crate::estimator::rng::SplitMix64;
@@ -1024,20 +1024,26 @@ impl Compensator for PaperNet {
         }
     }
 
-    /// The net's own `H P Hᵀ + max(R̂, floor)` where it has been trained
-    /// (the blend's weight `c`), and an untrained net's `H P₀ Hᵀ` where not:
-    /// there the fallback's variance, measured only where the vehicle was,
-    /// says nothing of the heading-dependent error, and sigmoids trained
-    /// elsewhere shrink `P` here too without having seen this heading.
-    fn predicted_variance_rad2(&self, x: &CompInput) -> f64 {
+    /// The net's own `H P Hᵀ` where it has been trained (the blend's weight
+    /// `c`), and an untrained net's `H P₀ Hᵀ` where not: there the
+    /// fallback's variance, measured only where the vehicle was, says
+    /// nothing of the heading-dependent error, and sigmoids trained
+    /// elsewhere shrink `P` here too without having seen this heading. The
+    /// noise is `max(R̂, floor)`.
+    fn predicted_uncertainty(&self, x: &CompInput) -> Uncertainty {
         let m = x.raw_heading_rad;
         if !m.is_finite() {
-            return f64::INFINITY;
+            return Uncertainty {
+                parameter_rad2: f64::INFINITY,
+                noise_rad2: 0.0,
+            };
         }
         let (_, hph, hh) = self.output_with_spreads(m);
-        let var_net = hph + self.innovation_var.max(self.cfg.variance_floor_rad2());
         let c = self.confidence(m).clamp(0.0, 1.0);
-        c * var_net + (1.0 - c) * var_net.max(self.cfg.p0 * hh)
+        Uncertainty {
+            parameter_rad2: c * hph + (1.0 - c) * hph.max(self.cfg.p0 * hh),
+            noise_rad2: self.innovation_var.max(self.cfg.variance_floor_rad2()),
+        }
     }
 
     /// One new sample, then the revisits. A non-finite heading or reference

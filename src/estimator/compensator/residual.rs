@@ -70,7 +70,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome};
+use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome, Uncertainty};
 use crate::estimator::angle;
 use crate::estimator::config_check::{ConfigError, Section};
 use crate::estimator::heading;
@@ -475,6 +475,22 @@ impl Compensator for ResidualNet {
         Estimate {
             heading_rad: angle::wrap_pi(m + fw.delta),
             variance_rad2: var.max(self.cfg.sigma_floor_deg.to_radians().powi(2)),
+        }
+    }
+
+    /// The weights' share `H P Hᵀ` and the measured noise `R`; a uniform
+    /// error where the features cannot be formed.
+    fn predicted_uncertainty(&self, x: &CompInput) -> Uncertainty {
+        let Some(f) = features(x) else {
+            return Uncertainty {
+                parameter_rad2: std::f64::consts::PI.powi(2) / 3.0,
+                noise_rad2: 0.0,
+            };
+        };
+        let fw = self.forward(&f);
+        Uncertainty {
+            parameter_rad2: self.weight_variance(&fw.jac),
+            noise_rad2: self.r().max(self.cfg.sigma_floor_deg.to_radians().powi(2)),
         }
     }
 
