@@ -29,7 +29,7 @@ use serde::{Deserialize, Serialize};
 
 use super::field::{Calibration, FieldModel};
 use super::{CompInput, Compensator, Estimate, ModelState, RestoreError, TrainOutcome};
-use super::{CompensatorConfig, ModelKind};
+use super::{CompensatorConfig, ModelKind, Uncertainty};
 use crate::estimator::angle;
 use crate::estimator::config_check::ConfigError;
 
@@ -198,6 +198,27 @@ impl Compensator for Hybrid {
         TrainOutcome {
             innovation_rad,
             accepted,
+        }
+    }
+
+    /// The residual net's, plus the field calibration's parameter share
+    /// under it: what the field fit does not know at this input the
+    /// residual net, trained on its output, has not seen either.
+    fn predicted_uncertainty(&self, x: &CompInput) -> Uncertainty {
+        let Some(xr) = self.residual_input(x) else {
+            return Uncertainty {
+                parameter_rad2: f64::INFINITY,
+                noise_rad2: 0.0,
+            };
+        };
+        let field = self
+            .field
+            .parameter_variance_rad2(x)
+            .unwrap_or(std::f64::consts::PI.powi(2) / 3.0);
+        let r = self.residual.predicted_uncertainty(&xr);
+        Uncertainty {
+            parameter_rad2: r.parameter_rad2 + field,
+            noise_rad2: r.noise_rad2,
         }
     }
 

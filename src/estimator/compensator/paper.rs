@@ -130,7 +130,7 @@
 use serde::{Deserialize, Serialize};
 use std::f64::consts::{PI, TAU};
 
-use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome};
+use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome, Uncertainty};
 use crate::estimator::angle;
 use crate::estimator::config_check::{ConfigError, Section};
 use crate::estimator::rng::SplitMix64;
@@ -939,6 +939,13 @@ impl PaperNet {
     /// Raw heading → `(net_output, H P Hᵀ)`, with `H` the Jacobian of the
     /// blended output near the seam.
     fn output_with_variance(&self, m: f64) -> (f64, f64) {
+        let (y, hph, _) = self.output_with_spreads(m);
+        (y, hph)
+    }
+
+    /// [`PaperNet::output_with_variance`] and `H Hᵀ`, what `H P₀ Hᵀ` (the
+    /// variance of an untrained net, `P₀ = p0 I`) is made of.
+    fn output_with_spreads(&self, m: f64) -> (f64, f64, f64) {
         let n = self.n();
         let s = self.cfg.hidden;
         let mut h_buf = [0.0; MAX_WEIGHTS];
@@ -956,7 +963,7 @@ impl PaperNet {
             }
         }
         sym_mat_vec(&self.p, n, h, ph);
-        (y, dot(h, ph).max(0.0))
+        (y, dot(h, ph).max(0.0), dot(h, h))
     }
 
     /// `R̂ ← R̂ + α (ν² − H P Hᵀ − R̂)`: innovation-based adaptive estimation
@@ -1014,6 +1021,28 @@ impl Compensator for PaperNet {
         Estimate {
             heading_rad: self.blend(m, y, c),
             variance_rad2: c * var_net + (1.0 - c) * self.fallback_var.max(floor),
+        }
+    }
+
+    /// The net's own `H P Hᵀ` where it has been trained (the blend's weight
+    /// `c`), and an untrained net's `H P₀ Hᵀ` where not: there the
+    /// fallback's variance, measured only where the vehicle was, says
+    /// nothing of the heading-dependent error, and sigmoids trained
+    /// elsewhere shrink `P` here too without having seen this heading. The
+    /// noise is `max(R̂, floor)`.
+    fn predicted_uncertainty(&self, x: &CompInput) -> Uncertainty {
+        let m = x.raw_heading_rad;
+        if !m.is_finite() {
+            return Uncertainty {
+                parameter_rad2: f64::INFINITY,
+                noise_rad2: 0.0,
+            };
+        }
+        let (_, hph, hh) = self.output_with_spreads(m);
+        let c = self.confidence(m).clamp(0.0, 1.0);
+        Uncertainty {
+            parameter_rad2: c * hph + (1.0 - c) * hph.max(self.cfg.p0 * hh),
+            noise_rad2: self.innovation_var.max(self.cfg.variance_floor_rad2()),
         }
     }
 
