@@ -200,6 +200,13 @@ pub fn short_reason(r: &NotReady) -> String {
         NotReady::Innovation { rms_deg, max_deg } => {
             format!("innov {rms_deg:.1}>{max_deg:.1} deg")
         }
+        NotReady::Uncertain { sigma_deg, max_deg } => {
+            format!("sigma {sigma_deg:.1}>{max_deg:.1} deg here")
+        }
+        NotReady::SectorInnovation { rms_deg, max_deg } => {
+            format!("innov {rms_deg:.1}>{max_deg:.1} deg here")
+        }
+        NotReady::Resuming { have, need } => format!("resuming {have}/{need}"),
     }
 }
 

@@ -18,6 +18,7 @@ fn plane_orbit(seed: u64) -> magbridge::replay::report::Report {
         seed,
         outages: vec![],
         anomalies: vec![],
+        ..Default::default()
     };
     let mut w = TlogWriter::new(std::fs::File::create(&path).unwrap());
     simulate(&opts, &mut w).unwrap();
