@@ -12,6 +12,13 @@
 //!   - [`estimator::heading`]: tilt compensation, magnetic heading, WMM declination.
 //!   - [`estimator::align`]: attitude interpolated to the magnetometer's time.
 //!   - [`estimator::propagation`]: the autopilot's yaw change between two times.
+//!   - [`estimator::mag_timing`]: repeated magnetometer vectors, and the field's delay
+//!     behind its time stamp.
+//!   - [`estimator::tilt`]: roll and pitch from accelerometer and gyro; what a tilt error
+//!     does to the heading; ours or the autopilot's.
+//!   - [`estimator::gyro_yaw`]: yaw carried by the gyro alone, its bias and scale learned.
+//!   - [`estimator::gsf_yaw`]: compass-free yaw from GPS velocity and the IMU (EKF-GSF).
+//!   - [`estimator::course_yaw`]: GPS course over ground as yaw while a rover drives straight.
 //!   - [`estimator::fusion`]: compensated headings fused with the short-term yaw change.
 //!   - [`estimator::reference_guard`]: the training reference held through yaw and GPS
 //!     position jumps.

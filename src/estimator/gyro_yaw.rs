@@ -1,0 +1,673 @@
+//! Yaw carried by the gyro alone.
+//!
+//! Once the autopilot fuses our heading its ATTITUDE.yaw follows us: carrying
+//! our heading with ATTITUDE's increments would feed our own error back. The
+//! gyro does not know what we send. Its yaw rate is the Euler yaw rate
+//! `ψ̇ = (q sin φ + r cos φ) / cos θ` less what is learned while a reference
+//! yaw (the GPS-aided autopilot yaw) is good: a body-z bias `b` (entering as
+//! `b cos φ / cos θ`) and a scale error `s` (`s ψ̇`), so that
+//! `ψ̇ = ψ̇_raw − b·cos φ/cos θ − s·ψ̇_raw`. A scale error matters as much as a
+//! bias for a vehicle that circles: 1 % of ten turns is 36°.
+//!
+//! The filter keeps the running integrals `G = ∫ψ̇_raw`, `C = ∫cos φ/cos θ`
+//! and the integration variance `V` in a time-indexed history, so the
+//! increment between any two times in it is
+//! `ΔG − b ΔC − s ΔG` with the current `b` and `s`, and its variance
+//! `ΔV + [ΔC ΔG] P_bs [ΔC ΔG]ᵀ + σ²_bw Δt³/3` (the bias's random walk
+//! through the interval). A three-state Kalman filter on `[ψ, b, s]` learns
+//! `b` and `s` by comparing its gyro-carried yaw with the reference.
+//!
+//! The core uses it as: keep a fused heading at `t0`; heading at `t` is
+//! `carry(YawAt { t0, heading, variance }, t)`.
+
+use std::collections::VecDeque;
+
+use crate::estimator::angle;
+
+/// `cos θ` is floored here (pitch ±80°): closer to vertical, yaw is not defined.
+const MIN_COS_PITCH: f64 = 0.17;
+/// A reference or an increment may reach this far past the last gyro sample,
+/// extrapolated with the last rate.
+const MAX_EXTRAPOLATION_S: f64 = 0.1;
+const MIN_REFERENCE_VARIANCE_RAD2: f64 = 1e-8;
+const MIN_VARIANCE: f64 = 1e-16;
+/// Whatever the input rate, the history holds at most this many samples.
+const MAX_MARKS: usize = 200_000;
+/// Beyond any gyro's range (2000°/s is 35 rad/s): a corrupt sample.
+const MAX_RATE_RAD_S: f64 = 50.0;
+/// A reference's variance is capped here (a σ of π: it says nothing).
+const MAX_REFERENCE_VARIANCE_RAD2: f64 = 10.0;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GyroYawConfig {
+    /// Angle random walk of the yaw rate, rad/√s: the gyro's noise density
+    /// plus the error of integrating 25–50 Hz samples of a turning vehicle.
+    pub arw_rad_sqrt_s: f64,
+    /// Random walk of the body-z bias, rad/s/√s.
+    pub bias_walk_rad_s_sqrt_s: f64,
+    /// Prior σ of the body-z bias, rad/s.
+    pub initial_bias_sigma_rad_s: f64,
+    /// Prior σ of the scale error (1 = 100 %).
+    pub initial_scale_sigma: f64,
+    /// Random walk of the scale error, 1/√s.
+    pub scale_walk_per_sqrt_s: f64,
+    /// References closer together than this are skipped: the reference's
+    /// own errors (a compass-dependent degree) change slowly, so fusing every
+    /// ATTITUDE would count the same error many times.
+    pub min_reference_interval_s: f64,
+    /// χ² gate (1 degree of freedom) on the reference innovation.
+    pub gate_chi2: f64,
+    /// After this many references rejected in a row the yaw is re-aligned to
+    /// the reference (it jumped: a reset of the autopilot's EKF).
+    pub realign_after_rejections: u32,
+    /// A longer step between gyro samples is a gap the gyro cannot bridge.
+    pub max_dt_s: f64,
+    /// How far back increments can be asked for, s.
+    pub history_s: f64,
+}
+
+impl Default for GyroYawConfig {
+    fn default() -> Self {
+        Self {
+            arw_rad_sqrt_s: 1e-3,
+            bias_walk_rad_s_sqrt_s: 1e-5,
+            initial_bias_sigma_rad_s: 0.5_f64.to_radians(),
+            initial_scale_sigma: 0.01,
+            scale_walk_per_sqrt_s: 1e-6,
+            min_reference_interval_s: 0.5,
+            // 99.9 % for one degree of freedom.
+            gate_chi2: 10.83,
+            realign_after_rejections: 5,
+            max_dt_s: 0.5,
+            history_s: 600.0,
+        }
+    }
+}
+
+/// A yaw at a time, with its variance.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct YawAt {
+    pub t_s: f64,
+    pub yaw_rad: f64,
+    pub variance_rad2: f64,
+}
+
+/// The gyro's yaw change between two times (not wrapped: turns count).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct YawIncrement {
+    pub yaw_rad: f64,
+    pub variance_rad2: f64,
+}
+
+/// What one gyro sample did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GyroStep {
+    /// The first sample (or the first after a gap): the integrals start here.
+    Started,
+    Integrated,
+    /// Longer than `max_dt_s` since the previous sample: history and yaw dropped,
+    /// the learned bias and scale kept.
+    Gap,
+    /// Not finite, or not after the previous sample: ignored.
+    Invalid,
+}
+
+/// What one reference yaw did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ReferenceStep {
+    /// The yaw state (re)started from it.
+    Aligned,
+    Fused,
+    /// Inside `min_reference_interval_s` of the last one fused.
+    Skipped,
+    Rejected,
+    /// Rejected too many times in a row: the yaw was reset to it.
+    Realigned,
+    /// Not finite, or not covered by the gyro history.
+    Invalid,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct GyroYawCounters {
+    pub invalid_gyro: u64,
+    pub gaps: u64,
+    pub fused: u64,
+    pub rejected: u64,
+    pub realigned: u64,
+    pub invalid_reference: u64,
+}
+
+/// Running integrals at one gyro sample.
+#[derive(Debug, Clone, Copy)]
+struct Mark {
+    t_s: f64,
+    /// `∫ψ̇_raw dt`, rad.
+    g: f64,
+    /// `∫cos φ / cos θ dt`, s: how much a body-z bias enters the yaw.
+    c: f64,
+    /// Integration variance accumulated, rad².
+    v: f64,
+    /// The yaw rate and bias coefficient at this sample, for extrapolation.
+    rate: f64,
+    coef: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct GyroYaw {
+    config: GyroYawConfig,
+    marks: VecDeque<Mark>,
+    /// `[ψ, b, s]`; ψ unwrapped, valid only while `yaw_known`.
+    x: [f64; 3],
+    p: [[f64; 3]; 3],
+    yaw_known: bool,
+    /// The yaw integrated with the bias and scale known at each step: smooth,
+    /// unlike `G` corrected afterwards, which jumps when the bias is updated.
+    integrated_rad: f64,
+    last_reference_s: Option<f64>,
+    rejections_in_a_row: u32,
+    counters: GyroYawCounters,
+}
+
+impl Default for GyroYaw {
+    fn default() -> Self {
+        Self::new(GyroYawConfig::default())
+    }
+}
+
+impl GyroYaw {
+    pub fn new(config: GyroYawConfig) -> Self {
+        let mut p = [[0.0; 3]; 3];
+        p[1][1] = config.initial_bias_sigma_rad_s.powi(2).max(MIN_VARIANCE);
+        p[2][2] = config.initial_scale_sigma.powi(2).max(MIN_VARIANCE);
+        Self {
+            config,
+            marks: VecDeque::new(),
+            x: [0.0; 3],
+            p,
+            yaw_known: false,
+            integrated_rad: 0.0,
+            last_reference_s: None,
+            rejections_in_a_row: 0,
+            counters: GyroYawCounters::default(),
+        }
+    }
+
+    /// Forgets everything, the learned bias and scale included.
+    pub fn reset(&mut self) {
+        *self = Self::new(self.config);
+    }
+
+    pub fn counters(&self) -> GyroYawCounters {
+        self.counters
+    }
+
+    /// Body-z gyro bias learned, rad/s (subtract from `r`).
+    pub fn bias_rad_s(&self) -> f64 {
+        self.x[1]
+    }
+
+    pub fn bias_variance(&self) -> f64 {
+        self.p[1][1]
+    }
+
+    /// Gyro yaw scale error learned (0.01: the gyro reads 1 % high).
+    pub fn scale_error(&self) -> f64 {
+        self.x[2]
+    }
+
+    pub fn scale_variance(&self) -> f64 {
+        self.p[2][2]
+    }
+
+    /// Time of the last gyro sample integrated.
+    pub fn last_time_s(&self) -> Option<f64> {
+        self.marks.back().map(|m| m.t_s)
+    }
+
+    /// The reference-aligned yaw at the last gyro sample: the last reference
+    /// carried by the gyro since. `None` before a reference or after a gap.
+    pub fn yaw(&self) -> Option<YawAt> {
+        let last = self.marks.back()?;
+        self.yaw_known.then(|| YawAt {
+            t_s: last.t_s,
+            yaw_rad: angle::wrap_pi(self.x[0]),
+            variance_rad2: self.p[0][0],
+        })
+    }
+
+    /// The gyro-integrated yaw at the last sample (unwrapped, from an
+    /// arbitrary origin, each step corrected with the bias and scale known
+    /// then): a smooth, time-true yaw for comparing changes, e.g. against the
+    /// magnetometer's.
+    pub fn integrated_yaw_rad(&self) -> Option<f64> {
+        self.marks.back().map(|_| self.integrated_rad)
+    }
+
+    /// One gyro sample at `t_s`: body rates (FRD, rad/s) and the roll and pitch
+    /// that project them on the yaw axis (ours, not the autopilot's once
+    /// those degrade).
+    pub fn propagate(
+        &mut self,
+        t_s: f64,
+        gyro_rad_s: [f64; 3],
+        roll_rad: f64,
+        pitch_rad: f64,
+    ) -> GyroStep {
+        let inputs = [
+            t_s,
+            gyro_rad_s[0],
+            gyro_rad_s[1],
+            gyro_rad_s[2],
+            roll_rad,
+            pitch_rad,
+        ];
+        if inputs.iter().any(|v| !v.is_finite())
+            || gyro_rad_s.iter().any(|w| w.abs() > MAX_RATE_RAD_S)
+        {
+            self.counters.invalid_gyro += 1;
+            return GyroStep::Invalid;
+        }
+        let (sf, cf) = roll_rad.sin_cos();
+        let ct = pitch_rad.cos().max(MIN_COS_PITCH);
+        let rate = (gyro_rad_s[1] * sf + gyro_rad_s[2] * cf) / ct;
+        let coef = cf / ct;
+        let Some(last) = self.marks.back().copied() else {
+            self.marks.push_back(Mark {
+                t_s,
+                g: 0.0,
+                c: 0.0,
+                v: 0.0,
+                rate,
+                coef,
+            });
+            return GyroStep::Started;
+        };
+        let dt = t_s - last.t_s;
+        if !(dt > 0.0) {
+            self.counters.invalid_gyro += 1;
+            return GyroStep::Invalid;
+        }
+        if dt > self.config.max_dt_s {
+            self.counters.gaps += 1;
+            self.marks.clear();
+            self.marks.push_back(Mark {
+                t_s,
+                g: 0.0,
+                c: 0.0,
+                v: 0.0,
+                rate,
+                coef,
+            });
+            self.forget_yaw();
+            return GyroStep::Gap;
+        }
+        let dg = 0.5 * (last.rate + rate) * dt;
+        let dc = 0.5 * (last.coef + coef) * dt;
+        // The trapezoid is exact for a rate linear in time; a rate that turned
+        // within the step is off by up to its change over the step.
+        let dv = self.config.arw_rad_sqrt_s.powi(2) * dt + ((rate - last.rate) * dt).powi(2) / 12.0;
+        self.marks.push_back(Mark {
+            t_s,
+            g: last.g + dg,
+            c: last.c + dc,
+            v: last.v + dv,
+            rate,
+            coef,
+        });
+        while self.marks.len() > MAX_MARKS
+            || self
+                .marks
+                .front()
+                .is_some_and(|m| t_s - m.t_s > self.config.history_s)
+        {
+            self.marks.pop_front();
+        }
+        self.predict(dt, dg, dc, dv);
+        GyroStep::Integrated
+    }
+
+    /// x ← F x, P ← F P Fᵀ + Q with ψ += dg − b dc − s dg, F = [[1, −dc, −dg], [0, 1, 0], [0, 0, 1]].
+    fn predict(&mut self, dt: f64, dg: f64, dc: f64, dv: f64) {
+        let [yaw, b, s] = self.x;
+        self.x[0] = yaw + dg - b * dc - s * dg;
+        self.integrated_rad += dg - b * dc - s * dg;
+        let f = [[1.0, -dc, -dg], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        let mut p = mul_abt(&mul(&f, &self.p), &f);
+        p[0][0] += dv;
+        p[1][1] += self.config.bias_walk_rad_s_sqrt_s.powi(2) * dt;
+        p[2][2] += self.config.scale_walk_per_sqrt_s.powi(2) * dt;
+        self.p = p;
+        self.tidy();
+    }
+
+    fn forget_yaw(&mut self) {
+        self.yaw_known = false;
+        self.x[0] = 0.0;
+        self.p[0] = [0.0; 3];
+        for row in self.p.iter_mut() {
+            row[0] = 0.0;
+        }
+        self.rejections_in_a_row = 0;
+    }
+
+    /// A reference yaw (the autopilot's while GPS is good) at `t_s` with its
+    /// variance. Only feed it while the reference is independent of what we
+    /// send: never once the autopilot fuses our heading.
+    pub fn observe_reference(
+        &mut self,
+        t_s: f64,
+        yaw_rad: f64,
+        variance_rad2: f64,
+    ) -> ReferenceStep {
+        if !(t_s.is_finite()
+            && yaw_rad.is_finite()
+            && variance_rad2.is_finite()
+            && variance_rad2 >= 0.0)
+        {
+            self.counters.invalid_reference += 1;
+            return ReferenceStep::Invalid;
+        }
+        let r = variance_rad2.clamp(MIN_REFERENCE_VARIANCE_RAD2, MAX_REFERENCE_VARIANCE_RAD2);
+        let Some(last) = self.marks.back().copied() else {
+            self.counters.invalid_reference += 1;
+            return ReferenceStep::Invalid;
+        };
+        // The integrals between the last gyro sample and the reference's time.
+        let Some(at_ref) = self.cumulative_at(t_s) else {
+            self.counters.invalid_reference += 1;
+            return ReferenceStep::Invalid;
+        };
+        let (dg, dc, dv) = (
+            at_ref.0 - last.g,
+            at_ref.1 - last.c,
+            (at_ref.2 - last.v).abs(),
+        );
+        let [yaw, b, s] = self.x;
+        if !self.yaw_known {
+            // Start the yaw from the reference, carried to the last gyro sample.
+            self.x[0] = yaw_rad - (dg - b * dc - s * dg);
+            self.p[0] = [r + dv, 0.0, 0.0];
+            for row in self.p.iter_mut().skip(1) {
+                row[0] = 0.0;
+            }
+            self.yaw_known = true;
+            self.last_reference_s = Some(t_s);
+            self.rejections_in_a_row = 0;
+            return ReferenceStep::Aligned;
+        }
+        if self
+            .last_reference_s
+            .is_some_and(|t0| (t_s - t0).abs() < self.config.min_reference_interval_s)
+        {
+            return ReferenceStep::Skipped;
+        }
+        // Predicted reference: ψ + (ΔG − b ΔC − s ΔG); H = ∂/∂[ψ, b, s].
+        let predicted = yaw + dg - b * dc - s * dg;
+        let h = [1.0, -dc, -dg];
+        let nu = angle::diff(yaw_rad, predicted);
+        let ph: [f64; 3] = [0, 1, 2].map(|i| (0..3).map(|j| self.p[i][j] * h[j]).sum());
+        let sv = (0..3).map(|i| h[i] * ph[i]).sum::<f64>() + r + dv;
+        if !(sv > 0.0 && sv.is_finite()) {
+            self.counters.invalid_reference += 1;
+            return ReferenceStep::Invalid;
+        }
+        self.last_reference_s = Some(t_s);
+        if !(nu * nu / sv <= self.config.gate_chi2) {
+            self.counters.rejected += 1;
+            self.rejections_in_a_row += 1;
+            if self.rejections_in_a_row >= self.config.realign_after_rejections {
+                self.counters.realigned += 1;
+                self.yaw_known = false;
+                self.observe_reference(t_s, yaw_rad, variance_rad2);
+                return ReferenceStep::Realigned;
+            }
+            return ReferenceStep::Rejected;
+        }
+        self.rejections_in_a_row = 0;
+        let k = ph.map(|v| v / sv);
+        for i in 0..3 {
+            self.x[i] += k[i] * nu;
+        }
+        // Joseph form: P = (I − k hᵀ) P (I − k hᵀ)ᵀ + k (r + dv) kᵀ.
+        let mut ikh = [[0.0; 3]; 3];
+        for i in 0..3 {
+            for j in 0..3 {
+                ikh[i][j] = f64::from(u8::from(i == j)) - k[i] * h[j];
+            }
+        }
+        let mut p = mul_abt(&mul(&ikh, &self.p), &ikh);
+        for i in 0..3 {
+            for j in 0..3 {
+                p[i][j] += k[i] * k[j] * (r + dv);
+            }
+        }
+        self.p = p;
+        self.tidy();
+        self.counters.fused += 1;
+        ReferenceStep::Fused
+    }
+
+    /// The gyro's yaw change from `t0_s` to `t1_s` (either order), with the
+    /// bias and scale as now known; `None` outside the history.
+    pub fn increment(&self, t0_s: f64, t1_s: f64) -> Option<YawIncrement> {
+        let a = self.cumulative_at(t0_s)?;
+        let b = self.cumulative_at(t1_s)?;
+        let (dg, dc, dv) = (b.0 - a.0, b.1 - a.1, (b.2 - a.2).abs());
+        let yaw = dg - self.x[1] * dc - self.x[2] * dg;
+        let j = [dc, dg];
+        let pbs = [[self.p[1][1], self.p[1][2]], [self.p[2][1], self.p[2][2]]];
+        let from_estimates = j[0] * (pbs[0][0] * j[0] + pbs[0][1] * j[1])
+            + j[1] * (pbs[1][0] * j[0] + pbs[1][1] * j[1]);
+        let span = (t1_s - t0_s).abs();
+        let walk = self.config.bias_walk_rad_s_sqrt_s.powi(2) * span.powi(3) / 3.0;
+        Some(YawIncrement {
+            yaw_rad: yaw,
+            variance_rad2: dv + from_estimates.max(0.0) + walk,
+        })
+    }
+
+    /// The increment from `t0_s` to the last gyro sample.
+    pub fn increment_since(&self, t0_s: f64) -> Option<YawIncrement> {
+        self.increment(t0_s, self.last_time_s()?)
+    }
+
+    /// A yaw known at `anchor.t_s` carried by the gyro to `t_s`: the anchor's
+    /// variance plus the increment's.
+    pub fn carry(&self, anchor: YawAt, t_s: f64) -> Option<YawAt> {
+        if !(anchor.yaw_rad.is_finite() && anchor.variance_rad2.is_finite()) {
+            return None;
+        }
+        let inc = self.increment(anchor.t_s, t_s)?;
+        Some(YawAt {
+            t_s,
+            yaw_rad: angle::wrap_pi(anchor.yaw_rad + inc.yaw_rad),
+            variance_rad2: anchor.variance_rad2.max(0.0) + inc.variance_rad2,
+        })
+    }
+
+    /// `(G, C, V)` at `t_s`: interpolated inside the history, extrapolated
+    /// with the last rate a little past its end.
+    fn cumulative_at(&self, t_s: f64) -> Option<(f64, f64, f64)> {
+        if !t_s.is_finite() {
+            return None;
+        }
+        let first = self.marks.front()?;
+        let last = self.marks.back()?;
+        if t_s < first.t_s {
+            return None;
+        }
+        if t_s >= last.t_s {
+            let tau = t_s - last.t_s;
+            if tau > MAX_EXTRAPOLATION_S {
+                return None;
+            }
+            let v = self.config.arw_rad_sqrt_s.powi(2) * tau;
+            return Some((
+                last.g + last.rate * tau,
+                last.c + last.coef * tau,
+                last.v + v,
+            ));
+        }
+        let i = self.marks.partition_point(|m| m.t_s <= t_s);
+        let (m0, m1) = (self.marks.get(i.checked_sub(1)?)?, self.marks.get(i)?);
+        let w = (t_s - m0.t_s) / (m1.t_s - m0.t_s);
+        let lerp = |a: f64, b: f64| a + w * (b - a);
+        Some((lerp(m0.g, m1.g), lerp(m0.c, m1.c), lerp(m0.v, m1.v)))
+    }
+
+    fn tidy(&mut self) {
+        let p = &mut self.p;
+        for i in 0..3 {
+            for j in (i + 1)..3 {
+                let m = 0.5 * (p[i][j] + p[j][i]);
+                p[i][j] = m;
+                p[j][i] = m;
+            }
+            p[i][i] = p[i][i].max(MIN_VARIANCE);
+        }
+        if p.iter().flatten().any(|v| !v.is_finite()) || self.x.iter().any(|v| !v.is_finite()) {
+            let fresh = Self::new(self.config);
+            self.p = fresh.p;
+            self.x = fresh.x;
+            self.yaw_known = false;
+        }
+    }
+}
+
+fn mul(a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
+    let mut m = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            m[i][j] = (0..3).map(|k| a[i][k] * b[k][j]).sum();
+        }
+    }
+    m
+}
+
+/// `A Bᵀ`.
+fn mul_abt(a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
+    let mut m = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            m[i][j] = (0..3).map(|k| a[i][k] * b[j][k]).sum();
+        }
+    }
+    m
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn deg(d: f64) -> f64 {
+        d.to_radians()
+    }
+
+    #[test]
+    fn given_a_level_turn_when_integrated_then_the_increment_is_the_turn() {
+        let mut g = GyroYaw::default();
+        for k in 0..=500 {
+            g.propagate(f64::from(k) * 0.02, [0.0, 0.0, deg(36.0)], 0.0, 0.0);
+        }
+        let inc = g.increment(0.0, 10.0).unwrap();
+        assert!(
+            (inc.yaw_rad - deg(360.0)).abs() < 1e-9,
+            "{}",
+            inc.yaw_rad.to_degrees()
+        );
+        let half = g.increment(2.5, 7.51).unwrap();
+        assert!((half.yaw_rad - deg(36.0 * 5.01)).abs() < 1e-9);
+        assert!(inc.variance_rad2 > half.variance_rad2);
+        assert!(g.increment(-1.0, 5.0).is_none());
+    }
+
+    #[test]
+    fn given_a_banked_vehicle_when_turning_then_the_rate_is_projected_on_the_yaw_axis() {
+        // Banked 30° in a level 20°/s turn: q = ψ̇ sin φ, r = ψ̇ cos φ.
+        let (phi, rate) = (deg(30.0), deg(20.0));
+        let mut g = GyroYaw::default();
+        for k in 0..=100 {
+            g.propagate(
+                f64::from(k) * 0.02,
+                [0.0, rate * phi.sin(), rate * phi.cos()],
+                phi,
+                0.0,
+            );
+        }
+        assert!((g.increment_since(0.0).unwrap().yaw_rad - deg(40.0)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn given_a_reference_and_a_biased_gyro_when_observed_then_bias_is_learned() {
+        let mut g = GyroYaw::default();
+        let bias = deg(0.3);
+        for k in 0..(200 * 50) {
+            let t = f64::from(k) * 0.02;
+            g.propagate(t, [0.0, 0.0, bias], 0.0, 0.0);
+            g.observe_reference(t, 0.0, deg(1.0).powi(2));
+        }
+        assert!(
+            (g.bias_rad_s() - bias).abs() < deg(0.005),
+            "{}",
+            g.bias_rad_s().to_degrees()
+        );
+        assert!(g.bias_variance().sqrt() < deg(0.01));
+        let c = g.counters();
+        assert!(c.fused > 390 && c.fused < 410, "{c:?}");
+    }
+
+    #[test]
+    fn given_bad_inputs_when_fed_then_they_are_ignored_and_counted() {
+        let mut g = GyroYaw::default();
+        assert_eq!(g.observe_reference(0.0, 0.0, 1e-4), ReferenceStep::Invalid);
+        assert_eq!(g.propagate(0.0, [0.0; 3], 0.0, 0.0), GyroStep::Started);
+        assert_eq!(g.propagate(f64::NAN, [0.0; 3], 0.0, 0.0), GyroStep::Invalid);
+        assert_eq!(
+            g.propagate(0.02, [f64::INFINITY, 0.0, 0.0], 0.0, 0.0),
+            GyroStep::Invalid
+        );
+        assert_eq!(g.propagate(0.0, [0.0; 3], 0.0, 0.0), GyroStep::Invalid);
+        assert_eq!(
+            g.propagate(0.02, [0.0; 3], 0.0, deg(90.0)),
+            GyroStep::Integrated
+        );
+        assert_eq!(
+            g.observe_reference(0.02, f64::NAN, 1e-4),
+            ReferenceStep::Invalid
+        );
+        assert_eq!(g.observe_reference(0.02, 0.0, -1.0), ReferenceStep::Invalid);
+        assert_eq!(g.observe_reference(5.0, 0.0, 1e-4), ReferenceStep::Invalid);
+        assert_eq!(g.observe_reference(0.02, 0.0, 0.0), ReferenceStep::Aligned);
+        assert_eq!(g.propagate(1e12, [0.0; 3], 0.0, 0.0), GyroStep::Gap);
+        assert!(g.yaw().is_none());
+        assert!(g.increment(0.0, 0.02).is_none());
+        assert!(g
+            .carry(
+                YawAt {
+                    t_s: 1e12,
+                    yaw_rad: f64::NAN,
+                    variance_rad2: 0.0
+                },
+                1e12
+            )
+            .is_none());
+        assert_eq!(g.counters().invalid_gyro, 3);
+        assert_eq!(g.counters().invalid_reference, 4);
+    }
+
+    #[test]
+    fn given_a_jumped_reference_when_rejected_in_a_row_then_the_yaw_realigns() {
+        let mut g = GyroYaw::default();
+        let mut steps = Vec::new();
+        for k in 0..(30 * 50) {
+            let t = f64::from(k) * 0.02;
+            g.propagate(t, [0.0; 3], 0.0, 0.0);
+            let reference = if t < 20.0 { 0.0 } else { deg(30.0) };
+            steps.push(g.observe_reference(t, reference, deg(0.5).powi(2)));
+        }
+        assert_eq!(g.counters().realigned, 1);
+        assert_eq!(g.counters().rejected, 5);
+        assert!(angle::diff(g.yaw().unwrap().yaw_rad, deg(30.0)).abs() < deg(0.1));
+        assert!(steps.contains(&ReferenceStep::Realigned));
+    }
+}
