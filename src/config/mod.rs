@@ -12,6 +12,7 @@ pub use crate::estimator::compensator::{CompensatorConfig, ModelKind};
 pub use crate::estimator::config_check::{check_range, ConfigError, Section};
 pub use crate::estimator::gps::GpsConfig;
 pub use crate::estimator::readiness::ReadinessConfig;
+pub use crate::estimator::reference::TrainingConfig;
 use crate::estimator::wavelet::WaveletDenoiser;
 pub use error::ConfigLoadError;
 
@@ -26,6 +27,7 @@ pub struct Config {
     pub gps: GpsConfig,
     pub compensator: CompensatorConfig,
     pub readiness: ReadinessConfig,
+    pub training: TrainingConfig,
     pub output: OutputConfig,
     pub link: LinkConfig,
     pub state: StateConfig,
@@ -58,6 +60,9 @@ pub struct InputConfig {
     /// The paper's causal wavelet denoising of the field (3-level Daubechies).
     pub wavelet: bool,
     pub wavelet_window: usize,
+    /// How much older than its time stamp the magnetometer's field is, ms;
+    /// `None` estimates it from turning.
+    pub mag_delay_ms: Option<f64>,
 }
 
 impl Default for InputConfig {
@@ -69,6 +74,7 @@ impl Default for InputConfig {
             max_attitude_age_s: 0.6,
             wavelet: false,
             wavelet_window: 32,
+            mag_delay_ms: None,
         }
     }
 }
@@ -264,6 +270,9 @@ impl Config {
                 ..e
             });
         }
+        if let Some(d) = i.mag_delay_ms {
+            check_range("input.mag_delay_ms", d, 0.0, 1000.0)?;
+        }
         if let Some(d) = self.heading.declination_deg {
             check_range("heading.declination_deg", d, -180.0, 180.0)?;
         }
@@ -275,6 +284,7 @@ impl Config {
         self.compensator.residual.validate()?;
         self.anomaly.validate()?;
         self.readiness.validate()?;
+        self.training.validate()?;
         let o = &self.output;
         check_range("output.rate_hz", o.rate_hz, 1.0, 50.0)?;
         check_range("output.component_id", o.component_id as f64, 1.0, 255.0)?;

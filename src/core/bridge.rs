@@ -14,7 +14,7 @@ use mavlink::MavHeader;
 use crate::config::{Config, SendPolicy};
 use crate::core::output::vision_position_estimate;
 use crate::core::state::{BridgeState, StateError, FORMAT_VERSION};
-use crate::core::telemetry::{self, BootClock, CompassId, MagSample, Telemetry};
+use crate::core::telemetry::{self, BootClock, CompassId, ImuSample, MagSample, Telemetry};
 use crate::estimator::ageing::Ageing;
 use crate::estimator::align::{Attitude, AttitudeHistory, Lookup};
 use crate::estimator::angle;
@@ -22,9 +22,12 @@ use crate::estimator::anomaly::{self, AnomalyDetector, Verdict};
 use crate::estimator::compensator::{self, CompInput, Compensator, Estimate};
 use crate::estimator::fusion::HeadingFusion;
 use crate::estimator::gps::{GpsFail, GpsHealth, GpsState};
-use crate::estimator::heading::{self, EarthField};
-use crate::estimator::propagation::{Check, YawPropagation};
+use crate::estimator::heading::{self, field_is_plausible, EarthField};
+use crate::estimator::inertial::Inertial;
+use crate::estimator::mag_timing;
+use crate::estimator::propagation::{BaseTrack, Check};
 use crate::estimator::readiness::{NotReady, Readiness};
+use crate::estimator::reference::TrainingReference;
 use crate::estimator::reference_guard::{PositionGuard, PositionSource, ReferenceGuard};
 use crate::estimator::wavelet::WaveletDenoiser;
 
@@ -100,6 +103,8 @@ pub enum Refusal {
     GpsJump { distance_m: f64, dt_s: f64 },
     /// A training sample while GPS positions were jumping.
     SuspectGps,
+    /// A training sample whose reference yaw was less certain than allowed.
+    UncertainReference { sigma_rad: f64 },
 }
 
 /// Receives the core's events. The default does nothing.
@@ -154,12 +159,20 @@ pub struct Counters {
     pub gps_position_jumps: u64,
     /// Training samples refused because GPS positions were jumping.
     pub training_skipped_gps_jump: u64,
+    /// Magnetometer vectors identical to the previous one: the compass had
+    /// not been read again, not a new sample.
+    pub mag_repeated: u64,
+    /// Training samples refused because the reference yaw (ATTITUDE with the
+    /// compass-free yaws) was less certain than `training.max_reference_sigma_deg`.
+    pub training_skipped_reference_sigma: u64,
 }
 
 /// A magnetometer sample waiting for an attitude that brackets it.
 #[derive(Debug, Clone, Copy)]
 struct PendingMag {
+    /// When the field was measured: its stamp less the magnetometer's delay.
     t_s: f64,
+    stamp_s: f64,
     field: [f64; 3],
 }
 
@@ -205,7 +218,11 @@ pub struct Bridge {
     /// Whether GPS positions were jumping (then the yaw is not trained on).
     positions: PositionGuard,
     /// The yaw the fused heading is carried with.
-    propagation: YawPropagation,
+    base: BaseTrack,
+    /// Tilt, gyro yaw, compass-free yaws and the magnetometer's timing.
+    inertial: Inertial,
+    /// ATTITUDE checked against the compass-free yaws: what is trained on.
+    training: TrainingReference,
 }
 
 impl Bridge {
@@ -258,7 +275,12 @@ impl Bridge {
             expect_compass: None,
             reference: ReferenceGuard::default(),
             positions: PositionGuard::default(),
-            propagation: YawPropagation::default(),
+            base: BaseTrack::default(),
+            inertial: Inertial::new(
+                cfg.input.mag_delay_ms.map(|ms| ms * 1e-3),
+                cfg.training.gps_velocity_delay_ms * 1e-3,
+            ),
+            training: TrainingReference::new(&cfg.training),
         }
     }
 
@@ -368,6 +390,16 @@ impl Bridge {
         self.model.calibration()
     }
 
+    /// What is known of the magnetometer's delay behind its stamp.
+    pub fn mag_delay(&self) -> mag_timing::DelayEstimate {
+        self.inertial.mag_delay()
+    }
+
+    /// The magnetometer delay in use, ms.
+    pub fn mag_delay_ms(&self) -> f64 {
+        self.inertial.mag_delay_ms()
+    }
+
     pub fn model_name(&self) -> &'static str {
         self.model.name()
     }
@@ -399,10 +431,12 @@ impl Bridge {
     ) {
         self.first_recv_us.get_or_insert(recv_us);
         self.recv_us = recv_us;
-        let Some(tel) = telemetry::from_mavlink(header, msg) else {
+        let tel = telemetry::from_mavlink(header, msg);
+        let imu = telemetry::imu_from_mavlink(msg);
+        if tel.is_none() && imu.is_none() {
             return;
-        };
-        if let Telemetry::Heartbeat(hb) = &tel {
+        }
+        if let Some(Telemetry::Heartbeat(hb)) = &tel {
             if self.autopilot.is_none()
                 && hb.is_autopilot
                 && (self.cfg.input.system_id == 0 || self.cfg.input.system_id == hb.system_id)
@@ -411,6 +445,7 @@ impl Bridge {
             {
                 self.autopilot = Some((hb.system_id, hb.component_id));
                 self.px4 = hb.is_px4;
+                self.inertial.set_vehicle(hb.vehicle);
                 self.check_vehicle();
             }
         }
@@ -426,20 +461,25 @@ impl Bridge {
             Some(_) => {}
         }
         self.counters.telemetry += 1;
+        if let Some((id, imu)) = imu {
+            self.on_imu(id, imu);
+        }
         match tel {
-            Telemetry::Heartbeat(_) => {}
-            Telemetry::Attitude(a) => self.on_attitude(a, obs),
-            Telemetry::Mag(m) => self.on_mag(m, obs),
-            Telemetry::Gps(g) => {
+            None | Some(Telemetry::Heartbeat(_)) => {}
+            Some(Telemetry::Attitude(a)) => self.on_attitude(a, obs),
+            Some(Telemetry::Mag(m)) => self.on_mag(m, obs),
+            Some(Telemetry::Gps(g)) => {
                 let forced = self.forced();
                 let was = self.gps.state();
                 let verdict = self.gps.on_report(self.clock.now_s(), &g, forced);
+                let reference = self.latest_attitude.map(|a| a.yaw_rad);
+                self.inertial.on_gps(self.clock.now_s(), &g, reference);
                 if g.fix_type >= 2 && (g.lat_deg != 0.0 || g.lon_deg != 0.0) {
                     self.on_position(PositionSource::GpsRaw, g.lat_deg, g.lon_deg, g.alt_m, obs);
                 }
                 self.gps_changed(was, verdict.err(), obs);
             }
-            Telemetry::Position(p) => {
+            Some(Telemetry::Position(p)) => {
                 if p.lat_deg != 0.0 || p.lon_deg != 0.0 {
                     self.on_position(
                         PositionSource::GlobalPosition,
@@ -450,8 +490,8 @@ impl Bridge {
                     );
                 }
             }
-            Telemetry::Battery { current_a } => self.current_a = Some(current_a),
-            Telemetry::Truth(t) => obs.event(&Event::Truth {
+            Some(Telemetry::Battery { current_a }) => self.current_a = Some(current_a),
+            Some(Telemetry::Truth(t)) => obs.event(&Event::Truth {
                 t_s: self.clock.now_s(),
                 yaw_rad: t.yaw_rad,
             }),
@@ -487,12 +527,44 @@ impl Bridge {
             // Output stops; the next outage starts sending at once.
             self.next_send_s = f64::NEG_INFINITY;
         }
+        self.switch_base(now == GpsState::Healthy);
         obs.event(&Event::Gps {
             t_s,
             state: now,
             reason,
             ready,
         });
+    }
+
+    /// The fused heading's track follows ATTITUDE while GPS is healthy and
+    /// the gyro from the moment it is not (the autopilot may then be fusing
+    /// what we send), each hand-over continuous at the newest ATTITUDE.
+    fn switch_base(&mut self, healthy: bool) {
+        let t_s = self.clock.now_s();
+        self.inertial.set_gps_healthy(t_s, healthy);
+        let Some(att) = self.latest_attitude else {
+            return;
+        };
+        let (t_att, inertial) = (self.latest_attitude_t_s, &self.inertial);
+        if healthy {
+            self.base
+                .to_attitude(t_att, att.yaw_rad, |a, t| inertial.carry(a, t));
+        } else {
+            self.base.to_gyro(t_att, att.yaw_rad);
+        }
+    }
+
+    /// RAW_IMU's gyro and accelerometer (HIGHRES_IMU's on PX4 without one).
+    fn on_imu(&mut self, id: CompassId, imu: ImuSample) {
+        let wanted = id == CompassId::RawImu || (self.px4 && !self.raw_imu_seen);
+        let Some(boot_s) = imu.boot_s.filter(|_| wanted) else {
+            return;
+        };
+        let t_s = self.clock.map(boot_s, self.recv_us);
+        let tilt = self.latest_attitude.map(|a| (a.roll_rad, a.pitch_rad));
+        self.inertial.on_imu(t_s, &imu, tilt);
+        let inertial = &self.inertial;
+        self.base.maintain(t_s, |a, t| inertial.carry(a, t));
     }
 
     fn on_attitude(&mut self, a: telemetry::AttitudeSample, obs: &mut dyn Observer) {
@@ -518,7 +590,8 @@ impl Bridge {
         } else {
             Check::Follow
         };
-        self.propagation
+        self.base
+            .propagation
             .on_attitude(t_s, a.yaw_rad, a.euler_yaw_rate_rad_s, check);
         if let Some(jump) = jump {
             self.counters.attitude_jumps += 1;
@@ -569,15 +642,25 @@ impl Bridge {
             }
             self.compass_in_use = Some(m.compass);
         }
-        self.counters.mag_samples += 1;
-        let t_s = match m.boot_s {
+        let stamp_s = match m.boot_s {
             Some(b) => self.clock.map(b, self.recv_us),
             None => self.clock.now_s(),
         };
-        if !m.field_body_mgauss.iter().all(|v| v.is_finite()) {
-            self.counters.mag_skipped_invalid += 1;
-            return;
+        match self.inertial.classify_mag(stamp_s, m.field_body_mgauss) {
+            mag_timing::MagSample::Repeat => {
+                self.counters.mag_repeated += 1;
+                return;
+            }
+            mag_timing::MagSample::Invalid => {
+                self.counters.mag_samples += 1;
+                self.counters.mag_skipped_invalid += 1;
+                return;
+            }
+            // Held: the same field for long, a still vehicle: a sample.
+            mag_timing::MagSample::Fresh | mag_timing::MagSample::Held => {}
         }
+        self.counters.mag_samples += 1;
+        let t_s = self.inertial.mag_time_s(stamp_s);
         let mut field = m.field_body_mgauss;
         if let Some(d) = self.denoisers.as_mut() {
             for (v, den) in field.iter_mut().zip(d.iter_mut()) {
@@ -587,7 +670,11 @@ impl Bridge {
         if self.pending.len() == Self::MAX_PENDING {
             self.drain_pending(true, obs);
         }
-        self.pending.push_back(PendingMag { t_s, field });
+        self.pending.push_back(PendingMag {
+            t_s,
+            stamp_s,
+            field,
+        });
         self.drain_pending(false, obs);
     }
 
@@ -656,13 +743,27 @@ impl Bridge {
             });
             return;
         }
-        let raw = angle::wrap_pi(
-            heading::magnetic_heading(p.field, att.roll_rad, att.pitch_rad) + declination,
-        );
+        // Levelled with our tilt or the autopilot's, whichever is more
+        // certain now; a tilt less certain than training's adds its heading
+        // error at this inclination to the sample's variance.
+        let Some(tilt) = self
+            .inertial
+            .tilt_choice(p.t_s, (att.roll_rad, att.pitch_rad))
+        else {
+            self.counters.mag_skipped_invalid += 1;
+            return;
+        };
+        let (roll, pitch) = (tilt.roll_rad, tilt.pitch_rad);
+        let magnetic = heading::magnetic_heading(p.field, roll, pitch);
+        let raw = angle::wrap_pi(magnetic + declination);
         if !raw.is_finite() {
             self.counters.mag_skipped_invalid += 1;
             return;
         }
+        self.inertial.observe_mag_heading(p.stamp_s, raw);
+        let tilt_variance_rad2 = wmm.map_or(0.0, |f| {
+            Inertial::tilt_heading_variance_rad2(&tilt, magnetic, f.inclination_rad)
+        });
         // A configured declination overrides the WMM's: turn the horizontal
         // field to it, so field models and the raw heading agree on north.
         let earth_ned = wmm.map(|f| {
@@ -677,25 +778,19 @@ impl Bridge {
         let x = CompInput {
             t_s: p.t_s,
             raw_heading_rad: raw,
-            roll_rad: att.roll_rad,
-            pitch_rad: att.pitch_rad,
+            roll_rad: roll,
+            pitch_rad: pitch,
             field_body_mgauss: p.field,
             current_a: self.current_a,
             declination_rad: declination,
             earth_field_ned_mgauss: earth_ned,
         };
         let mut compensated = self.model.predict(&x);
+        compensated.variance_rad2 += tilt_variance_rad2;
         let gps = self.gps.state();
         let departure = earth_ned.and_then(|ned| {
             let cal = self.model.calibration();
-            anomaly::departure(
-                p.field,
-                att.roll_rad,
-                att.pitch_rad,
-                self.current_a,
-                ned,
-                cal.as_ref(),
-            )
+            anomaly::departure(p.field, roll, pitch, self.current_a, ned, cal.as_ref())
         });
         let verdict = self
             .anomaly
@@ -743,10 +838,14 @@ impl Bridge {
         // A stopped sample's heading is not believed: the fusion keeps what
         // it had, and nothing is sent until the field is normal again.
         if !self.anomaly_stop {
+            let inertial = &self.inertial;
+            let base = self
+                .base
+                .yaw(p.t_s, att.yaw_rad, |a, t| inertial.carry(a, t));
             self.fusion.update(
                 p.t_s,
                 &compensated,
-                self.propagation.yaw(att.yaw_rad),
+                base,
                 trained && outcome_accepted,
                 self.readiness.verdict().is_ok(),
                 anomaly_variance_rad2,
@@ -807,14 +906,28 @@ impl Bridge {
                 why: Refusal::ReferenceStep { step_rad, followed },
             });
         }
-        if reference.is_none() {
+        let Some(attitude_yaw) = reference else {
             self.counters.training_skipped_attitude_jump += 1;
             obs.event(&Event::Refused {
                 t_s,
                 why: Refusal::SuspectReference,
             });
+            return None;
+        };
+        let free = self.inertial.compass_free_at(t_s);
+        let r = self.training.combine(attitude_yaw, &free);
+        if !(r.sigma_rad() <= self.cfg.training.max_reference_sigma_deg.to_radians()) {
+            self.counters.training_skipped_reference_sigma += 1;
+            obs.event(&Event::Refused {
+                t_s,
+                why: Refusal::UncertainReference {
+                    sigma_rad: r.sigma_rad(),
+                },
+            });
+            return None;
         }
-        reference
+        self.inertial.learn_gyro(t_s, r.yaw_rad, r.variance_rad2);
+        Some(r.yaw_rad)
     }
 
     /// A position reported by `source`: used unless it jumped (see
@@ -865,7 +978,10 @@ impl Bridge {
         let rate = Some(att.yaw_rate_rad_s)
             .filter(|r| r.abs() <= MAX_GYRO_RATE_RAD_S)
             .unwrap_or(0.0);
-        let yaw_now = self.propagation.yaw(att.yaw_rad + rate * dt);
+        let inertial = &self.inertial;
+        let yaw_now = self
+            .base
+            .yaw(now, att.yaw_rad + rate * dt, |a, t| inertial.carry(a, t));
         let Some((yaw, var)) = self.fusion.heading(now, yaw_now) else {
             return;
         };
@@ -917,22 +1033,6 @@ impl Bridge {
 
 /// A gyro's full scale (2000°/s): a yaw rate beyond it is not a measurement.
 const MAX_GYRO_RATE_RAD_S: f64 = 34.9;
-
-/// Whether a field of `magnitude` mG can be a compass reading: within a
-/// factor of four of the Earth's field where it is known (hard and soft iron
-/// change the magnitude, but not by that much on a vehicle that can navigate
-/// by compass), else between 20 and 20 000 mG. A stuck-at-zero or saturated
-/// compass falls outside.
-fn field_is_plausible(magnitude: f64, earth_ned_mgauss: Option<[f64; 3]>) -> bool {
-    let earth = earth_ned_mgauss
-        .map(|f| f.iter().map(|v| v * v).sum::<f64>().sqrt())
-        .filter(|e| e.is_finite() && *e > 1.0);
-    let (lo, hi) = match earth {
-        Some(e) => (0.25 * e, 4.0 * e),
-        None => (20.0, 20_000.0),
-    };
-    magnitude >= lo && magnitude <= hi
-}
 
 #[cfg(test)]
 mod tests {
@@ -1037,17 +1137,5 @@ mod tests {
         );
         let c = b.counters();
         assert_eq!((c.before_autopilot, c.foreign, c.mag_samples), (1, 2, 0));
-    }
-
-    #[test]
-    fn a_field_near_zero_or_far_beyond_the_earths_is_no_compass_reading() {
-        let earth = Some([200.0, 0.0, 400.0]);
-        assert!(field_is_plausible(450.0, earth));
-        assert!(field_is_plausible(200.0, earth));
-        assert!(!field_is_plausible(3.0, earth));
-        assert!(!field_is_plausible(5000.0, earth));
-        assert!(!field_is_plausible(f64::NAN, earth));
-        assert!(field_is_plausible(450.0, None));
-        assert!(!field_is_plausible(5.0, None));
     }
 }

@@ -10,7 +10,8 @@ use mavlink::MavHeader;
 
 use crate::config::CompassSource;
 pub use crate::estimator::samples::{
-    AttitudeSample, CompassId, GpsReport, MagSample, PositionSample, TruthSample,
+    AttitudeSample, CompassId, GpsReport, ImuSample, MagSample, PositionSample, TruthSample,
+    VehicleKind,
 };
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -20,6 +21,7 @@ pub struct HeartbeatInfo {
     /// True when the sender says it is an autopilot (not a GCS or companion).
     pub is_autopilot: bool,
     pub is_px4: bool,
+    pub vehicle: VehicleKind,
 }
 
 /// One domain sample.
@@ -91,6 +93,7 @@ pub fn from_mavlink(header: &MavHeader, msg: &MavMessage) -> Option<Telemetry> {
                         | MavType::MAV_TYPE_ADSB
                 ),
             is_px4: h.autopilot == MavAutopilot::MAV_AUTOPILOT_PX4,
+            vehicle: vehicle_kind(h.mavtype),
         }),
         MavMessage::RAW_IMU(m) => scaled_mag(
             boot_from_us(m.time_usec),
@@ -147,6 +150,8 @@ pub fn from_mavlink(header: &MavHeader, msg: &MavMessage) -> Option<Telemetry> {
             // Zero is what a sender without the extension fields leaves there.
             h_acc_m: (m.h_acc != 0).then_some(m.h_acc as f64 / 1000.0),
             vel_acc_m_s: (m.vel_acc != 0).then_some(m.vel_acc as f64 / 1000.0),
+            speed_m_s: (m.vel != u16::MAX).then_some(m.vel as f64 / 100.0),
+            course_rad: (m.cog != u16::MAX).then_some((m.cog as f64 / 100.0).to_radians()),
             lat_deg: m.lat as f64 * 1e-7,
             lon_deg: m.lon as f64 * 1e-7,
             alt_m: m.alt as f64 / 1000.0,
@@ -168,6 +173,46 @@ pub fn from_mavlink(header: &MavHeader, msg: &MavMessage) -> Option<Telemetry> {
         _ => return None,
     };
     Some(t)
+}
+
+/// mG to m/s²: RAW_IMU's accelerometer unit is a thousandth of standard gravity.
+const MG_TO_M_S2: f64 = 9.806_65e-3;
+
+/// The inertial part of an IMU message: RAW_IMU's gyro (mrad/s) and
+/// accelerometer (mG), HIGHRES_IMU's (rad/s, m/s²). `None` for other messages.
+/// Which of them the core uses is its choice, as for the compass.
+pub fn imu_from_mavlink(msg: &MavMessage) -> Option<(CompassId, ImuSample)> {
+    match msg {
+        MavMessage::RAW_IMU(m) => Some((
+            CompassId::RawImu,
+            ImuSample {
+                boot_s: boot_from_us(m.time_usec),
+                gyro_rad_s: [m.xgyro, m.ygyro, m.zgyro].map(|g| f64::from(g) * 1e-3),
+                specific_force_m_s2: [m.xacc, m.yacc, m.zacc].map(|a| f64::from(a) * MG_TO_M_S2),
+            },
+        )),
+        MavMessage::HIGHRES_IMU(m) => Some((
+            CompassId::HighresImu,
+            ImuSample {
+                boot_s: boot_from_us(m.time_usec),
+                gyro_rad_s: [m.xgyro, m.ygyro, m.zgyro].map(f64::from),
+                specific_force_m_s2: [m.xacc, m.yacc, m.zacc].map(f64::from),
+            },
+        )),
+        _ => None,
+    }
+}
+
+fn vehicle_kind(t: MavType) -> VehicleKind {
+    use MavType::*;
+    match t {
+        MAV_TYPE_GROUND_ROVER => VehicleKind::Ground,
+        MAV_TYPE_SURFACE_BOAT => VehicleKind::Boat,
+        MAV_TYPE_FIXED_WING | MAV_TYPE_FLAPPING_WING | MAV_TYPE_KITE | MAV_TYPE_PARAFOIL => {
+            VehicleKind::FixedWing
+        }
+        _ => VehicleKind::Other,
+    }
 }
 
 /// ψ̇ from roll, pitch and the body rates q, r (ZYX Euler kinematics).
@@ -298,5 +343,26 @@ mod tests {
         let h = MavHeader::default();
         let m = MavMessage::RAW_IMU(RAW_IMU_DATA::default());
         assert_eq!(from_mavlink(&h, &m), None);
+    }
+
+    #[test]
+    fn given_raw_imu_when_converted_then_the_inertial_part_is_in_si_units() {
+        use mavlink::dialects::ardupilotmega::RAW_IMU_DATA;
+        let m = MavMessage::RAW_IMU(RAW_IMU_DATA {
+            time_usec: 2_000_000,
+            xgyro: 100,
+            zgyro: -50,
+            zacc: -1000,
+            xacc: 20,
+            ..Default::default()
+        });
+        let (id, imu) = imu_from_mavlink(&m).unwrap();
+        assert_eq!(id, CompassId::RawImu);
+        assert_eq!(imu.boot_s, Some(2.0));
+        assert!(
+            (imu.gyro_rad_s[0] - 0.1).abs() < 1e-12 && (imu.gyro_rad_s[2] + 0.05).abs() < 1e-12
+        );
+        assert!((imu.specific_force_m_s2[2] + 9.80665).abs() < 1e-9);
+        assert!((imu.specific_force_m_s2[0] - 0.196133).abs() < 1e-9);
     }
 }

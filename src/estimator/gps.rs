@@ -201,6 +201,8 @@ mod tests {
             hdop: Some(0.9),
             h_acc_m: Some(1.2),
             vel_acc_m_s: Some(0.2),
+            speed_m_s: Some(5.0),
+            course_rad: Some(0.3),
             lat_deg: 0.0,
             lon_deg: 0.0,
             alt_m: 0.0,

@@ -125,6 +125,22 @@ pub fn distance_m(lat1: f64, lon1: f64, lat2: f64, lon2: f64) -> f64 {
     r * (dlat * dlat + dlon * dlon).sqrt()
 }
 
+/// Whether a field of `magnitude` mG can be a compass reading: within a
+/// factor of four of the Earth's field where it is known (hard and soft iron
+/// change the magnitude, but not by that much on a vehicle that can navigate
+/// by compass), else between 20 and 20 000 mG. A stuck-at-zero or saturated
+/// compass falls outside.
+pub fn field_is_plausible(magnitude: f64, earth_ned_mgauss: Option<[f64; 3]>) -> bool {
+    let earth = earth_ned_mgauss
+        .map(|f| f.iter().map(|v| v * v).sum::<f64>().sqrt())
+        .filter(|e| e.is_finite() && *e > 1.0);
+    let (lo, hi) = match earth {
+        Some(e) => (0.25 * e, 4.0 * e),
+        None => (20.0, 20_000.0),
+    };
+    magnitude >= lo && magnitude <= hi
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -224,5 +240,17 @@ mod tests {
         let old = earth_field(-35.3632, 149.1652, 584.0, 1_381_700_000.0).unwrap();
         assert!(old.date_clamped);
         assert!(earth_field(95.0, 0.0, 0.0, 1_748_736_000.0).is_none());
+    }
+
+    #[test]
+    fn a_field_near_zero_or_far_beyond_the_earths_is_no_compass_reading() {
+        let earth = Some([200.0, 0.0, 400.0]);
+        assert!(field_is_plausible(450.0, earth));
+        assert!(field_is_plausible(200.0, earth));
+        assert!(!field_is_plausible(3.0, earth));
+        assert!(!field_is_plausible(5000.0, earth));
+        assert!(!field_is_plausible(f64::NAN, earth));
+        assert!(field_is_plausible(450.0, None));
+        assert!(!field_is_plausible(5.0, None));
     }
 }

@@ -20,8 +20,19 @@
 //! is constant while GPS is healthy (but for a jump of the autopilot's yaw,
 //! a reset, which is checked too), so the fusion's offset to it is learned
 //! as before.
+//!
+//! Without GPS, though, the autopilot may be fusing our heading: then its
+//! yaw follows what we sent, and any part of its increments we follow feeds
+//! our own corrections back into the track we correct (a loop whose gain the
+//! check's bound sets, largest while the turn rate changes). [`BaseTrack`]
+//! therefore carries the yaw with the gyro alone from the moment GPS stops
+//! being healthy ([`crate::estimator::gyro_yaw`], its bias learned while GPS
+//! was good), anchored to the propagated yaw then so that the track is
+//! continuous, and hands back to ATTITUDE, again continuously, once GPS is
+//! healthy.
 
 use crate::estimator::angle;
+use crate::estimator::gyro_yaw::YawAt;
 
 /// Increments over longer gaps carry ATTITUDE's yaw as it is: the rate may
 /// have changed in between, nothing bounds the gyro's error.
@@ -78,6 +89,83 @@ impl YawPropagation {
     /// The propagated yaw when ATTITUDE's is `attitude_yaw_rad`.
     pub fn yaw(&self, attitude_yaw_rad: f64) -> f64 {
         angle::wrap_pi(attitude_yaw_rad + self.d_rad)
+    }
+
+    /// Makes the propagated yaw `yaw_rad` where ATTITUDE's is `attitude_yaw_rad`.
+    pub fn rebase(&mut self, attitude_yaw_rad: f64, yaw_rad: f64) {
+        let d = angle::diff(yaw_rad, attitude_yaw_rad);
+        if d.is_finite() {
+            self.d_rad = d;
+        }
+    }
+}
+
+/// Anchors older than this are moved up (to a time the gyro's history still
+/// holds, a little before the newest).
+const REANCHOR_AFTER_S: f64 = 60.0;
+const REANCHOR_LAG_S: f64 = 5.0;
+
+/// The yaw the fused heading is carried with: the propagated ATTITUDE yaw
+/// while GPS is healthy, the gyro's from the moment it is not.
+#[derive(Debug, Clone, Default)]
+pub struct BaseTrack {
+    pub propagation: YawPropagation,
+    /// The gyro's starting point while it carries the track.
+    anchor: Option<YawAt>,
+}
+
+impl BaseTrack {
+    /// Whether the gyro carries the track.
+    pub fn on_gyro(&self) -> bool {
+        self.anchor.is_some()
+    }
+
+    /// The track at `t_s` when ATTITUDE's yaw there is `attitude_yaw_rad`;
+    /// `carry` is the gyro's (see [`crate::estimator::gyro_yaw::GyroYaw::carry`]).
+    /// Where the gyro does not reach, the propagated ATTITUDE yaw.
+    pub fn yaw(
+        &self,
+        t_s: f64,
+        attitude_yaw_rad: f64,
+        carry: impl Fn(YawAt, f64) -> Option<YawAt>,
+    ) -> f64 {
+        self.anchor
+            .and_then(|a| carry(a, t_s))
+            .map_or_else(|| self.propagation.yaw(attitude_yaw_rad), |y| y.yaw_rad)
+    }
+
+    /// GPS stopped being healthy: from `t_s` (ATTITUDE's yaw then
+    /// `attitude_yaw_rad`) the gyro carries the track.
+    pub fn to_gyro(&mut self, t_s: f64, attitude_yaw_rad: f64) {
+        if self.anchor.is_none() && t_s.is_finite() {
+            self.anchor = Some(YawAt {
+                t_s,
+                yaw_rad: self.propagation.yaw(attitude_yaw_rad),
+                variance_rad2: 0.0,
+            });
+        }
+    }
+
+    /// GPS is healthy again: ATTITUDE carries the track from where the gyro left it.
+    pub fn to_attitude(
+        &mut self,
+        t_s: f64,
+        attitude_yaw_rad: f64,
+        carry: impl Fn(YawAt, f64) -> Option<YawAt>,
+    ) {
+        let yaw = self.yaw(t_s, attitude_yaw_rad, carry);
+        self.anchor = None;
+        self.propagation.rebase(attitude_yaw_rad, yaw);
+    }
+
+    /// Keeps the anchor within the gyro's history through a long outage.
+    pub fn maintain(&mut self, now_s: f64, carry: impl Fn(YawAt, f64) -> Option<YawAt>) {
+        let Some(a) = self.anchor else { return };
+        if now_s - a.t_s > REANCHOR_AFTER_S {
+            if let Some(moved) = carry(a, now_s - REANCHOR_LAG_S) {
+                self.anchor = Some(moved);
+            }
+        }
     }
 }
 
@@ -142,5 +230,46 @@ mod tests {
         p.on_attitude(2.0, deg(10.0), 0.0, Check::Gyro);
         p.on_attitude(2.1, deg(20.0), f64::NAN, Check::Gyro);
         assert_eq!(p.yaw(deg(20.0)), deg(20.0));
+    }
+
+    /// A gyro that turns at 1°/s from t = 0: the increment between two times.
+    fn gyro(a: YawAt, t: f64) -> Option<YawAt> {
+        Some(YawAt {
+            t_s: t,
+            yaw_rad: angle::wrap_pi(a.yaw_rad + deg(1.0) * (t - a.t_s)),
+            variance_rad2: a.variance_rad2,
+        })
+    }
+
+    #[test]
+    fn given_gps_lost_when_attitude_follows_what_we_send_then_the_track_ignores_it() {
+        let mut b = BaseTrack::default();
+        b.propagation
+            .on_attitude(0.0, deg(10.0), deg(1.0), Check::Follow);
+        b.to_gyro(0.0, deg(10.0));
+        assert!(b.on_gyro());
+        // ATTITUDE wanders 5° off the motion: the track moves with the gyro only.
+        for k in 1..=100 {
+            let t = f64::from(k) * 0.1;
+            let att = deg(10.0 + t + 0.5 * t);
+            b.propagation.on_attitude(t, att, deg(1.0), Check::Bounded);
+            assert!(angle::diff(b.yaw(t, att, gyro), deg(10.0 + t)).abs() < 1e-9);
+        }
+        // Back on ATTITUDE, continuous at the hand-over.
+        let att = deg(25.0);
+        let before = b.yaw(10.0, att, gyro);
+        b.to_attitude(10.0, att, gyro);
+        assert!(!b.on_gyro());
+        assert!(angle::diff(b.yaw(10.0, att, gyro), before).abs() < 1e-12);
+    }
+
+    #[test]
+    fn given_a_long_outage_when_maintained_then_the_anchor_moves_up_without_a_step() {
+        let mut b = BaseTrack::default();
+        b.to_gyro(0.0, 0.0);
+        let before = b.yaw(100.0, 0.0, gyro);
+        b.maintain(100.0, gyro);
+        assert!(angle::diff(b.yaw(100.0, 0.0, gyro), before).abs() < 1e-12);
+        assert_eq!(b.yaw(100.0, 0.0, |_, _| None), 0.0, "no gyro: ATTITUDE");
     }
 }

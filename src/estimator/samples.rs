@@ -22,6 +22,38 @@ pub struct MagSample {
     pub gyro_rad_s: Option<[f64; 3]>,
 }
 
+/// The inertial part of an IMU message (RAW_IMU): body FRD rates and
+/// specific force (what an accelerometer measures: `(0, 0, −g)` at rest, level).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImuSample {
+    /// Autopilot boot time of the sample, when the message carries one.
+    pub boot_s: Option<f64>,
+    pub gyro_rad_s: [f64; 3],
+    pub specific_force_m_s2: [f64; 3],
+}
+
+/// What kind of vehicle the autopilot flies or drives, as far as the
+/// estimators care: whether it goes where it points.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum VehicleKind {
+    /// Wheels on the ground: the course over ground is the heading when it drives straight.
+    Ground,
+    /// Moves along its nose, but a current makes course and heading differ.
+    Boat,
+    /// Moves along its nose in coordinated flight (but wind makes course and heading differ).
+    FixedWing,
+    /// A multicopter, a submarine, or not known yet: no assumption.
+    #[default]
+    Other,
+}
+
+impl VehicleKind {
+    /// Whether its velocity is along its nose (the centripetal aid to the tilt holds).
+    pub fn moves_where_it_points(self) -> bool {
+        !matches!(self, VehicleKind::Other)
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AttitudeSample {
     pub boot_s: f64,
@@ -45,6 +77,10 @@ pub struct GpsReport {
     pub hdop: Option<f64>,
     pub h_acc_m: Option<f64>,
     pub vel_acc_m_s: Option<f64>,
+    /// Ground speed, when the receiver reports it.
+    pub speed_m_s: Option<f64>,
+    /// Course over ground, clockwise from north, when the receiver reports it.
+    pub course_rad: Option<f64>,
     pub lat_deg: f64,
     pub lon_deg: f64,
     pub alt_m: f64,

@@ -521,6 +521,8 @@ pub fn replay(cfg: &Config, log: &Path, opts: &ReplayOptions) -> Result<Report, 
         duration_s,
         mag_samples: counters.mag_samples,
         training_samples: counters.training_samples,
+        mag_delay_ms: bridge.mag_delay_ms(),
+        mag_delay: describe_delay(bridge.mag_delay()),
         outages: eval.outages.clone(),
         truth: if use_simstate { "simstate" } else { "attitude" }.to_string(),
         heading_error_deg: HeadingErrors {
@@ -544,6 +546,24 @@ pub fn replay(cfg: &Config, log: &Path, opts: &ReplayOptions) -> Result<Report, 
         tlog: stats,
         counters,
     })
+}
+
+/// How the magnetometer delay is known, for the report.
+fn describe_delay(d: crate::estimator::mag_timing::DelayEstimate) -> String {
+    use crate::estimator::mag_timing::{DelayEstimate, Unknown};
+    match d {
+        DelayEstimate::Fixed { .. } => "configured".into(),
+        DelayEstimate::Estimated { sigma_s, .. } => {
+            format!("estimated, ±{:.0} ms", sigma_s * 1e3)
+        }
+        DelayEstimate::Unknown(Unknown::NotEnoughTurning { .. }) => {
+            "not known: not enough turning yet".into()
+        }
+        DelayEstimate::Unknown(Unknown::Flat { .. }) => {
+            "not known: the turns did not single out a lag".into()
+        }
+        DelayEstimate::Unknown(Unknown::AtLimit) => "not known: longer than 250 ms".into(),
+    }
 }
 
 /// Writes the report as pretty JSON.

@@ -112,6 +112,11 @@ pub struct Report {
     pub duration_s: f64,
     pub mag_samples: u64,
     pub training_samples: u64,
+    /// The magnetometer's delay behind its stamp in use at the end, ms
+    /// (configured, or estimated; 0 while unknown).
+    pub mag_delay_ms: f64,
+    /// Whether `mag_delay_ms` was configured, estimated, or is not known yet.
+    pub mag_delay: String,
     pub outages: Vec<OutageReport>,
     /// `"simstate"` or `"attitude"`.
     pub truth: String,
@@ -149,6 +154,10 @@ impl Report {
                 .map_or("never".to_string(), |t| format!("{t:.1} s"))
         );
         let c = &self.counters;
+        s += &format!(
+            "  magnetometer delay {:.0} ms ({}), {} repeated vectors dropped, {} samples refused for an uncertain reference\n",
+            self.mag_delay_ms, self.mag_delay, c.mag_repeated, c.training_skipped_reference_sigma
+        );
         let refused = c.attitude_jumps
             + c.mag_skipped_implausible_field
             + c.gps_position_jumps

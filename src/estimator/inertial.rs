@@ -1,0 +1,441 @@
+//! What the IMU and the GPS velocity tell without the compass, kept in one
+//! place for the core: the magnetometer's own time ([`mag_timing`]), our
+//! roll and pitch ([`tilt`]) and whose to level the field with, the yaw the
+//! gyro carries ([`gyro_yaw`]), and the compass-free yaws that check the
+//! training reference ([`gsf_yaw`], [`course_yaw`]).
+//!
+//! Times are the core's clock, seconds. The IMU's own stamp is the time of
+//! its gyro and accelerometer; the magnetometer's field is older than its
+//! stamp by the delay estimated here.
+
+use std::collections::VecDeque;
+
+use crate::estimator::angle;
+use crate::estimator::course_yaw::{earth_yaw_rate_rad_s, CourseSample, CourseYaw};
+use crate::estimator::gsf_yaw::{GsfConfig, GsfYaw};
+use crate::estimator::gyro_yaw::{GyroYaw, YawAt};
+use crate::estimator::mag_timing::{
+    DelayConfig, DelayEstimate, DelayEstimator, DelayMode, MagFreshness, MagSample,
+};
+use crate::estimator::samples::{GpsReport, ImuSample, VehicleKind};
+use crate::estimator::tilt::{
+    self, CentripetalAid, Tilt, TiltChoice, TiltFilter, AUTOPILOT_TILT_SIGMA_WITHOUT_GPS_RAD,
+    AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD,
+};
+
+/// How long our tilt is kept, to pair it with a magnetometer sample's time.
+const TILT_HISTORY_S: f64 = 2.0;
+/// A GPS speed older than this is no aid to the tilt.
+const MAX_AID_AGE_S: f64 = 1.0;
+/// A course yaw older than this is not offered for a magnetometer sample.
+const MAX_COURSE_AGE_S: f64 = 0.5;
+/// Without a velocity source the autopilot's roll and pitch drift apart from
+/// the truth over about this long (3–4.4° after one to two minutes measured).
+const AUTOPILOT_TILT_DEGRADE_S: f64 = 60.0;
+/// The increment the gyro may be asked for past its last sample (it
+/// extrapolates with the last rate that far).
+const MAX_CARRY_AHEAD_S: f64 = 0.1;
+/// Memory of how far our tilt was from the autopilot's GPS-aided one, s.
+const OWN_TILT_CHECK_S: f64 = 120.0;
+
+/// The compass-free yaws at one time, each with its variance.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct CompassFree {
+    pub gsf: Option<YawAt>,
+    pub course: Option<YawAt>,
+}
+
+/// The IMU-fed estimators.
+#[derive(Debug, Clone)]
+pub struct Inertial {
+    vehicle: VehicleKind,
+    tilt: TiltFilter,
+    tilt_history: VecDeque<(f64, Tilt)>,
+    gyro: GyroYaw,
+    gsf: GsfYaw,
+    course: CourseYaw,
+    course_yaw: Option<YawAt>,
+    freshness: MagFreshness,
+    delay: DelayEstimator,
+    last_imu_s: Option<f64>,
+    /// The last GPS ground speed while GPS was healthy: (time, m/s).
+    speed: Option<(f64, f64)>,
+    /// Since when GPS has not been healthy.
+    lost_since_s: Option<f64>,
+    /// Mean square of our tilt's distance from the autopilot's while GPS was
+    /// healthy (the autopilot's is then within a few tenths of a degree):
+    /// how good ours really is, braking and turning included, rad².
+    own_tilt_ms_rad2: Option<f64>,
+    /// The same without GPS: what it grew to says how far the autopilot's drifted.
+    outage_gap_ms_rad2: Option<f64>,
+}
+
+impl Inertial {
+    /// `mag_delay_s`: a fixed magnetometer delay, or `None` to estimate it;
+    /// `gps_velocity_delay_s`: how much older GPS velocity is than the IMU
+    /// sample it arrives with.
+    pub fn new(mag_delay_s: Option<f64>, gps_velocity_delay_s: f64) -> Self {
+        let mode = match mag_delay_s {
+            Some(d) if d.is_finite() && d >= 0.0 => DelayMode::Fixed(d),
+            _ => DelayMode::Estimate,
+        };
+        Inertial {
+            vehicle: VehicleKind::Other,
+            tilt: TiltFilter::default(),
+            tilt_history: VecDeque::new(),
+            gyro: GyroYaw::default(),
+            gsf: GsfYaw::new(GsfConfig {
+                gps_delay_s: gps_velocity_delay_s,
+                ..GsfConfig::default()
+            }),
+            course: CourseYaw::default(),
+            course_yaw: None,
+            freshness: MagFreshness::default(),
+            delay: DelayEstimator::new(DelayConfig {
+                mode,
+                ..DelayConfig::default()
+            }),
+            last_imu_s: None,
+            speed: None,
+            lost_since_s: None,
+            own_tilt_ms_rad2: None,
+            outage_gap_ms_rad2: None,
+        }
+    }
+
+    pub fn set_vehicle(&mut self, vehicle: VehicleKind) {
+        self.vehicle = vehicle;
+    }
+
+    pub fn vehicle(&self) -> VehicleKind {
+        self.vehicle
+    }
+
+    /// GPS became healthy, or stopped being healthy, at `t_s`.
+    pub fn set_gps_healthy(&mut self, t_s: f64, healthy: bool) {
+        match (healthy, self.lost_since_s) {
+            (true, _) => {
+                self.lost_since_s = None;
+                self.outage_gap_ms_rad2 = None;
+            }
+            (false, None) => self.lost_since_s = Some(t_s),
+            (false, Some(_)) => {}
+        }
+    }
+
+    fn gps_healthy(&self) -> bool {
+        self.lost_since_s.is_none()
+    }
+
+    /// One IMU sample at `t_s`; `autopilot_tilt`: the autopilot's roll and
+    /// pitch now, if known.
+    pub fn on_imu(&mut self, t_s: f64, imu: &ImuSample, autopilot_tilt: Option<(f64, f64)>) {
+        if !t_s.is_finite() {
+            return;
+        }
+        let dt = match self.last_imu_s {
+            Some(t0) if t_s <= t0 => return,
+            Some(t0) => Some(t_s - t0),
+            None => None,
+        };
+        self.last_imu_s = Some(t_s);
+        let aid = self
+            .speed
+            .filter(|&(ts, _)| self.gps_healthy() && t_s - ts <= MAX_AID_AGE_S)
+            .filter(|_| self.vehicle.moves_where_it_points())
+            .map(|(_, v)| CentripetalAid { speed_m_s: v });
+        if let Some(dt) = dt {
+            self.tilt
+                .update(dt, imu.gyro_rad_s, imu.specific_force_m_s2, aid);
+        }
+        if let Some(t) = self.tilt.attitude() {
+            if let (Some((r, p)), Some(dt)) = (autopilot_tilt, dt) {
+                // Per axis, as the tilt's variance is.
+                let gap2 = 0.5 * (angle::diff(t.roll_rad, r).powi(2) + (t.pitch_rad - p).powi(2));
+                let (ms, memory_s) = if self.gps_healthy() {
+                    (&mut self.own_tilt_ms_rad2, OWN_TILT_CHECK_S)
+                } else {
+                    (&mut self.outage_gap_ms_rad2, AUTOPILOT_TILT_DEGRADE_S)
+                };
+                if gap2.is_finite() {
+                    let w = (dt / memory_s).min(1.0);
+                    let ms = ms.get_or_insert(gap2);
+                    *ms += w * (gap2 - *ms);
+                }
+            }
+            self.tilt_history.push_back((t_s, t));
+            while self
+                .tilt_history
+                .front()
+                .is_some_and(|&(t0, _)| t_s - t0 > TILT_HISTORY_S)
+            {
+                self.tilt_history.pop_front();
+            }
+        }
+        // The gyro is projected on the yaw axis with the tilt trusted now.
+        let Some(choice) = self.tilt_choice(t_s, autopilot_tilt.unwrap_or((f64::NAN, f64::NAN)))
+        else {
+            return;
+        };
+        let (roll, pitch) = (choice.roll_rad, choice.pitch_rad);
+        self.gyro.propagate(t_s, imu.gyro_rad_s, roll, pitch);
+        if let Some(dt) = dt {
+            self.gsf
+                .predict(dt, imu.gyro_rad_s, imu.specific_force_m_s2, roll, pitch);
+        }
+        if let Some(rate) = earth_yaw_rate_rad_s(imu.gyro_rad_s, roll, pitch) {
+            self.course.push_yaw_rate(t_s, rate);
+        }
+        if let Some(yaw) = self.gyro.integrated_yaw_rad() {
+            self.delay.observe_reference(t_s, yaw);
+        }
+    }
+
+    /// One GPS report at `t_s`; its velocity is used while GPS is healthy.
+    /// `reference_yaw_rad`: a yaw right to within tens of degrees (the
+    /// autopilot's), against which a reversing rover's course is refused.
+    pub fn on_gps(&mut self, t_s: f64, r: &GpsReport, reference_yaw_rad: Option<f64>) {
+        if !self.gps_healthy() {
+            return;
+        }
+        let Some(speed) = r.speed_m_s.filter(|v| v.is_finite() && *v >= 0.0) else {
+            return;
+        };
+        self.speed = Some((t_s, speed));
+        let Some(course) = r.course_rad.filter(|c| c.is_finite()) else {
+            return;
+        };
+        let (s, c) = course.sin_cos();
+        self.gsf
+            .fuse_velocity([speed * c, speed * s], r.vel_acc_m_s.unwrap_or(f64::NAN));
+        if self.vehicle == VehicleKind::Ground {
+            if let Some(reference) = reference_yaw_rad {
+                let sample = CourseSample {
+                    speed_m_s: speed,
+                    course_rad: course,
+                    speed_accuracy_m_s: r.vel_acc_m_s,
+                };
+                self.course_yaw = self
+                    .course
+                    .update(t_s, sample, reference)
+                    .ok()
+                    .map(|e| YawAt {
+                        t_s,
+                        yaw_rad: e.yaw_rad,
+                        variance_rad2: e.variance_rad2,
+                    });
+            }
+        }
+    }
+
+    /// The σ of the autopilot's roll and pitch: small with GPS; without it
+    /// as far as it has drifted from ours beyond how far ours was from it
+    /// with GPS, and never more than it can drift in the time since GPS was
+    /// lost (degrees over the first minute).
+    pub fn autopilot_tilt_sigma_rad(&self, t_s: f64) -> f64 {
+        let Some(t0) = self.lost_since_s else {
+            return AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD;
+        };
+        let degraded = ((t_s - t0) / AUTOPILOT_TILT_DEGRADE_S).clamp(0.0, 1.0);
+        let most = AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD
+            .hypot(AUTOPILOT_TILT_SIGMA_WITHOUT_GPS_RAD * degraded);
+        let excess = self.outage_gap_ms_rad2.unwrap_or(0.0) - self.own_tilt_ms_rad2.unwrap_or(0.0);
+        let shown = AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD.hypot(excess.max(0.0).sqrt());
+        if shown.is_finite() {
+            shown.min(most)
+        } else {
+            most
+        }
+    }
+
+    /// Our tilt nearest `t_s` in the recent history.
+    fn own_tilt_at(&self, t_s: f64) -> Option<Tilt> {
+        self.tilt_history
+            .iter()
+            .min_by(|a, b| (a.0 - t_s).abs().total_cmp(&(b.0 - t_s).abs()))
+            .filter(|(t, _)| (t - t_s).abs() <= TILT_HISTORY_S)
+            .map(|&(_, t)| t)
+    }
+
+    /// Whose roll and pitch to level the field with at `t_s`: the
+    /// autopilot's (`autopilot`) while GPS is healthy; without it ours or the
+    /// autopilot's, whichever is more certain then. Ours is taken to be no
+    /// better than it was against the autopilot's GPS-aided tilt.
+    pub fn tilt_choice(&self, t_s: f64, autopilot: (f64, f64)) -> Option<TiltChoice> {
+        let sigma_ap = self.autopilot_tilt_sigma_rad(t_s);
+        let own = self.own_tilt_at(t_s).map(|t| Tilt {
+            variance_rad2: t.variance_rad2.max(self.own_tilt_ms_rad2.unwrap_or(0.0)),
+            ..t
+        });
+        let ap_ok = autopilot.0.is_finite() && autopilot.1.is_finite();
+        if self.gps_healthy() && ap_ok {
+            return tilt::choose(None, autopilot, sigma_ap);
+        }
+        tilt::choose(own, autopilot, sigma_ap)
+    }
+
+    /// The variance a tilt choice adds to a heading beyond what training
+    /// saw (levelled with the autopilot's GPS-aided tilt): the model's own
+    /// variance already holds that much. `magnetic_heading_rad` and
+    /// `inclination_rad` where the vehicle is.
+    pub fn tilt_heading_variance_rad2(
+        choice: &TiltChoice,
+        magnetic_heading_rad: f64,
+        inclination_rad: f64,
+    ) -> f64 {
+        let sigma = |s| {
+            tilt::heading_sigma_from_tilt(
+                s,
+                choice.roll_rad,
+                choice.pitch_rad,
+                magnetic_heading_rad,
+                inclination_rad,
+            )
+        };
+        let extra =
+            sigma(choice.sigma_rad).powi(2) - sigma(AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD).powi(2);
+        if extra.is_finite() {
+            extra.max(0.0)
+        } else {
+            0.0
+        }
+    }
+
+    /// Whether a magnetometer vector stamped `stamp_s` is a new sample.
+    pub fn classify_mag(&mut self, stamp_s: f64, field: [f64; 3]) -> MagSample {
+        self.freshness.classify(stamp_s, field)
+    }
+
+    /// When the field of a fresh sample stamped `stamp_s` was measured: its
+    /// stamp less the delay (none while the delay is not known).
+    pub fn mag_time_s(&self, stamp_s: f64) -> f64 {
+        self.delay.sample_time_s(stamp_s, 0.0)
+    }
+
+    /// The levelled heading of a fresh sample at its stamp, for the delay estimate.
+    pub fn observe_mag_heading(&mut self, stamp_s: f64, heading_rad: f64) {
+        self.delay.observe_mag(stamp_s, heading_rad);
+    }
+
+    pub fn mag_delay(&self) -> DelayEstimate {
+        self.delay.estimate()
+    }
+
+    /// The delay in use, ms (0 while it is not known and none is configured).
+    pub fn mag_delay_ms(&self) -> f64 {
+        self.delay.delay_s().unwrap_or(0.0) * 1e3
+    }
+
+    /// The compass's own update rate, Hz.
+    pub fn mag_rate_hz(&self) -> Option<f64> {
+        self.freshness.rate_hz()
+    }
+
+    /// A reference yaw at `t_s` the gyro learns its bias and scale from:
+    /// only while it is independent of what we send (GPS healthy).
+    pub fn learn_gyro(&mut self, t_s: f64, yaw_rad: f64, variance_rad2: f64) {
+        if self.gps_healthy() {
+            self.gyro.observe_reference(t_s, yaw_rad, variance_rad2);
+        }
+    }
+
+    /// A yaw known at `anchor.t_s` carried by the gyro to `t_s` (at most a
+    /// little past the last gyro sample); `None` where the gyro does not
+    /// reach.
+    pub fn carry(&self, anchor: YawAt, t_s: f64) -> Option<YawAt> {
+        let last = self.gyro.last_time_s()?;
+        self.gyro
+            .carry(anchor, t_s.min(last + MAX_CARRY_AHEAD_S))
+            .map(|y| YawAt { t_s, ..y })
+    }
+
+    /// The compass-free yaws carried to `t_s`.
+    pub fn compass_free_at(&self, t_s: f64) -> CompassFree {
+        let at = |y: YawAt| {
+            self.gyro.increment(y.t_s, t_s).map(|inc| YawAt {
+                t_s,
+                yaw_rad: angle::wrap_pi(y.yaw_rad + inc.yaw_rad),
+                variance_rad2: y.variance_rad2 + inc.variance_rad2,
+            })
+        };
+        let gsf = self.gyro.last_time_s().and_then(|t_imu| {
+            let e = self.gsf.yaw()?;
+            at(YawAt {
+                t_s: t_imu,
+                yaw_rad: e.yaw_rad,
+                variance_rad2: e.variance_rad2,
+            })
+        });
+        let course = self
+            .course_yaw
+            .filter(|c| (t_s - c.t_s).abs() <= MAX_COURSE_AGE_S)
+            .and_then(at);
+        CompassFree { gsf, course }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn imu_at_rest() -> ImuSample {
+        ImuSample {
+            boot_s: None,
+            gyro_rad_s: [0.0, 0.0, 0.01],
+            specific_force_m_s2: [0.0, 0.0, -tilt::GRAVITY_M_S2],
+        }
+    }
+
+    #[test]
+    fn given_gps_lost_when_a_minute_passes_then_the_autopilots_tilt_is_trusted_less_than_ours() {
+        let mut i = Inertial::new(None, 0.0);
+        for k in 0..300 {
+            i.on_imu(f64::from(k) * 0.04, &imu_at_rest(), Some((0.0, 0.0)));
+        }
+        let with_gps = i.tilt_choice(12.0, (0.0, 0.0)).unwrap();
+        assert_eq!(with_gps.source, tilt::TiltSource::Autopilot);
+        i.set_gps_healthy(12.0, false);
+        for k in 300..2000 {
+            i.on_imu(f64::from(k) * 0.04, &imu_at_rest(), Some((0.0, 0.0)));
+        }
+        let later = i.tilt_choice(80.0, (0.0, 0.0)).unwrap();
+        assert_eq!(later.source, tilt::TiltSource::Own);
+        assert!(i.autopilot_tilt_sigma_rad(80.0) > 4.0_f64.to_radians());
+    }
+
+    #[test]
+    fn given_a_gyro_turning_when_carrying_a_yaw_then_it_moves_with_the_turn() {
+        let mut i = Inertial::new(Some(0.05), 0.0);
+        for k in 0..=100 {
+            i.on_imu(f64::from(k) * 0.04, &imu_at_rest(), Some((0.0, 0.0)));
+        }
+        let anchor = YawAt {
+            t_s: 1.0,
+            yaw_rad: 0.5,
+            variance_rad2: 0.0,
+        };
+        let y = i.carry(anchor, 3.0).unwrap();
+        assert!((y.yaw_rad - 0.52).abs() < 1e-6, "{}", y.yaw_rad);
+        assert!(y.variance_rad2 > 0.0);
+        assert!((i.mag_time_s(10.0) - 9.95).abs() < 1e-12);
+        assert!(
+            i.carry(anchor, 30.0).is_some(),
+            "clamped to the gyro's reach"
+        );
+    }
+
+    #[test]
+    fn given_non_finite_or_backward_times_when_fed_then_nothing_panics() {
+        let mut i = Inertial::new(None, 0.0);
+        i.on_imu(f64::NAN, &imu_at_rest(), None);
+        i.on_imu(1.0, &imu_at_rest(), None);
+        i.on_imu(0.5, &imu_at_rest(), Some((f64::NAN, 0.0)));
+        let bad = ImuSample {
+            boot_s: None,
+            gyro_rad_s: [f64::INFINITY, 0.0, 0.0],
+            specific_force_m_s2: [f64::NAN; 3],
+        };
+        i.on_imu(2.0, &bad, None);
+        assert_eq!(i.compass_free_at(2.0), CompassFree::default());
+    }
+}
