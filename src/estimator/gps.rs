@@ -353,6 +353,8 @@ mod props {
                     hdop,
                     h_acc_m,
                     vel_acc_m_s,
+                    speed_m_s: None,
+                    course_rad: None,
                     lat_deg: 0.0,
                     lon_deg: 0.0,
                     alt_m: 0.0,

@@ -13,7 +13,7 @@ use std::collections::VecDeque;
 use crate::estimator::angle;
 use crate::estimator::course_yaw::{earth_yaw_rate_rad_s, CourseSample, CourseYaw};
 use crate::estimator::gsf_yaw::{GsfConfig, GsfYaw};
-use crate::estimator::gyro_yaw::{GyroYaw, YawAt};
+use crate::estimator::gyro_yaw::{GyroYaw, GyroYawConfig, YawAt};
 use crate::estimator::mag_timing::{
     DelayConfig, DelayEstimate, DelayEstimator, DelayMode, MagFreshness, MagSample,
 };
@@ -35,6 +35,21 @@ const AUTOPILOT_TILT_DEGRADE_S: f64 = 60.0;
 /// The increment the gyro may be asked for past its last sample (it
 /// extrapolates with the last rate that far).
 const MAX_CARRY_AHEAD_S: f64 = 0.1;
+/// How far back the gyro's increments reach: past the oldest magnetometer
+/// sample waiting for its attitude and the base track's anchor (moved up
+/// every minute).
+const GYRO_HISTORY_S: f64 = 120.0;
+/// Below this turn rate and this departure of |f| from g our tilt is
+/// gravity's, whatever the speed: the autopilot's drift is measured there.
+const QUIET_RATE_RAD_S: f64 = 0.05;
+const QUIET_FORCE_M_S2: f64 = 0.3;
+/// The autopilot's tilt counts as drifted once it is this far (RMS per
+/// axis) beyond how far ours was from it with GPS: less is within what
+/// braking and turning do to ours unaided.
+const MIN_SHOWN_DRIFT_RAD: f64 = 1.0 * std::f64::consts::PI / 180.0;
+/// Speed assumed for the centripetal error of our unaided tilt in a turn
+/// when GPS never gave one, m/s.
+const UNAIDED_SPEED_M_S: f64 = 5.0;
 /// Memory of how far our tilt was from the autopilot's GPS-aided one, s.
 const OWN_TILT_CHECK_S: f64 = 120.0;
 
@@ -50,7 +65,9 @@ pub struct CompassFree {
 pub struct Inertial {
     vehicle: VehicleKind,
     tilt: TiltFilter,
-    tilt_history: VecDeque<(f64, Tilt)>,
+    /// (time, our tilt, how far an unexplained centripetal acceleration
+    /// may tilt it then as a variance).
+    tilt_history: VecDeque<(f64, Tilt, f64)>,
     gyro: GyroYaw,
     gsf: GsfYaw,
     course: CourseYaw,
@@ -83,7 +100,10 @@ impl Inertial {
             vehicle: VehicleKind::Other,
             tilt: TiltFilter::default(),
             tilt_history: VecDeque::new(),
-            gyro: GyroYaw::default(),
+            gyro: GyroYaw::new(GyroYawConfig {
+                history_s: GYRO_HISTORY_S,
+                ..GyroYawConfig::default()
+            }),
             gsf: GsfYaw::new(GsfConfig {
                 gps_delay_s: gps_velocity_delay_s,
                 ..GsfConfig::default()
@@ -149,7 +169,12 @@ impl Inertial {
                 .update(dt, imu.gyro_rad_s, imu.specific_force_m_s2, aid);
         }
         if let Some(t) = self.tilt.attitude() {
-            if let (Some((r, p)), Some(dt)) = (autopilot_tilt, dt) {
+            let rate = norm(imu.gyro_rad_s);
+            let quiet = rate < QUIET_RATE_RAD_S
+                && (norm(imu.specific_force_m_s2) - tilt::GRAVITY_M_S2).abs() < QUIET_FORCE_M_S2;
+            if let (Some((r, p)), Some(dt), true) =
+                (autopilot_tilt, dt, quiet || self.gps_healthy())
+            {
                 // Per axis, as the tilt's variance is.
                 let gap2 = 0.5 * (angle::diff(t.roll_rad, r).powi(2) + (t.pitch_rad - p).powi(2));
                 let (ms, memory_s) = if self.gps_healthy() {
@@ -163,11 +188,19 @@ impl Inertial {
                     *ms += w * (gap2 - *ms);
                 }
             }
-            self.tilt_history.push_back((t_s, t));
+            let speed = self
+                .speed
+                .map_or(UNAIDED_SPEED_M_S, |s| s.1.max(UNAIDED_SPEED_M_S));
+            let turning = if aid.is_some() {
+                0.0
+            } else {
+                (rate * speed / tilt::GRAVITY_M_S2).atan().powi(2)
+            };
+            self.tilt_history.push_back((t_s, t, turning));
             while self
                 .tilt_history
                 .front()
-                .is_some_and(|&(t0, _)| t_s - t0 > TILT_HISTORY_S)
+                .is_some_and(|&(t0, _, _)| t_s - t0 > TILT_HISTORY_S)
             {
                 self.tilt_history.pop_front();
             }
@@ -240,7 +273,12 @@ impl Inertial {
         let most = AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD
             .hypot(AUTOPILOT_TILT_SIGMA_WITHOUT_GPS_RAD * degraded);
         let excess = self.outage_gap_ms_rad2.unwrap_or(0.0) - self.own_tilt_ms_rad2.unwrap_or(0.0);
-        let shown = AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD.hypot(excess.max(0.0).sqrt());
+        let drift = if excess > MIN_SHOWN_DRIFT_RAD.powi(2) {
+            excess.sqrt()
+        } else {
+            0.0
+        };
+        let shown = AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD.hypot(drift);
         if shown.is_finite() {
             shown.min(most)
         } else {
@@ -248,13 +286,17 @@ impl Inertial {
         }
     }
 
-    /// Our tilt nearest `t_s` in the recent history.
+    /// Our tilt nearest `t_s` in the recent history, its variance at least
+    /// what an unexplained turn could do to it then.
     fn own_tilt_at(&self, t_s: f64) -> Option<Tilt> {
         self.tilt_history
             .iter()
             .min_by(|a, b| (a.0 - t_s).abs().total_cmp(&(b.0 - t_s).abs()))
-            .filter(|(t, _)| (t - t_s).abs() <= TILT_HISTORY_S)
-            .map(|&(_, t)| t)
+            .filter(|(t, _, _)| (t - t_s).abs() <= TILT_HISTORY_S)
+            .map(|&(_, t, turning)| Tilt {
+                variance_rad2: t.variance_rad2.max(turning),
+                ..t
+            })
     }
 
     /// Whose roll and pitch to level the field with at `t_s`: the
@@ -374,6 +416,10 @@ impl Inertial {
     }
 }
 
+fn norm(v: [f64; 3]) -> f64 {
+    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -387,7 +433,7 @@ mod tests {
     }
 
     #[test]
-    fn given_gps_lost_when_a_minute_passes_then_the_autopilots_tilt_is_trusted_less_than_ours() {
+    fn given_gps_lost_when_the_autopilots_tilt_drifts_from_ours_then_ours_is_chosen() {
         let mut i = Inertial::new(None, 0.0);
         for k in 0..300 {
             i.on_imu(f64::from(k) * 0.04, &imu_at_rest(), Some((0.0, 0.0)));
@@ -395,12 +441,30 @@ mod tests {
         let with_gps = i.tilt_choice(12.0, (0.0, 0.0)).unwrap();
         assert_eq!(with_gps.source, tilt::TiltSource::Autopilot);
         i.set_gps_healthy(12.0, false);
+        // Without GPS the autopilot's roll walks 4° away while the vehicle sits level.
+        let drift = |t: f64| (4.0 * ((t - 12.0) / 60.0).min(1.0)).to_radians();
+        for k in 300..2000 {
+            let t = f64::from(k) * 0.04;
+            i.on_imu(t, &imu_at_rest(), Some((drift(t), 0.0)));
+        }
+        let early = i.tilt_choice(14.0, (drift(14.0), 0.0)).unwrap();
+        assert_eq!(early.source, tilt::TiltSource::Autopilot, "{early:?}");
+        let later = i.tilt_choice(80.0, (drift(80.0), 0.0)).unwrap();
+        assert_eq!(later.source, tilt::TiltSource::Own, "{later:?}");
+        assert!(i.autopilot_tilt_sigma_rad(80.0) > 1.5_f64.to_radians());
+    }
+
+    #[test]
+    fn given_gps_lost_when_the_autopilots_tilt_agrees_with_ours_then_it_is_kept() {
+        let mut i = Inertial::new(None, 0.0);
+        for k in 0..300 {
+            i.on_imu(f64::from(k) * 0.04, &imu_at_rest(), Some((0.0, 0.0)));
+        }
+        i.set_gps_healthy(12.0, false);
         for k in 300..2000 {
             i.on_imu(f64::from(k) * 0.04, &imu_at_rest(), Some((0.0, 0.0)));
         }
-        let later = i.tilt_choice(80.0, (0.0, 0.0)).unwrap();
-        assert_eq!(later.source, tilt::TiltSource::Own);
-        assert!(i.autopilot_tilt_sigma_rad(80.0) > 4.0_f64.to_radians());
+        assert!(i.autopilot_tilt_sigma_rad(80.0) < 0.5_f64.to_radians());
     }
 
     #[test]

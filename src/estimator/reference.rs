@@ -250,7 +250,8 @@ mod tests {
             "{}",
             c.attitude_variance_rad2.sqrt().to_degrees()
         );
-        assert!(angle::diff(c.yaw_rad, deg(90.0)).abs() < deg(0.1));
+        // 6° off at σ 5.7°, the GSF at 1°: 0.18° left of the 6°.
+        assert!(angle::diff(c.yaw_rad, deg(90.0)).abs() < deg(0.25));
         assert!(c.sigma_rad() < deg(1.0));
         // In that sector without the GSF, ATTITUDE alone is above the threshold.
         let alone = r.combine(deg(96.0), &free(None));
