@@ -37,8 +37,8 @@ const AUTOPILOT_TILT_DEGRADE_S: f64 = 60.0;
 const MAX_CARRY_AHEAD_S: f64 = 0.1;
 /// How far back the gyro's increments reach: past the oldest magnetometer
 /// sample waiting for its attitude and the base track's anchor (moved up
-/// every minute).
-const GYRO_HISTORY_S: f64 = 120.0;
+/// every 20 s).
+const GYRO_HISTORY_S: f64 = 40.0;
 /// Below this turn rate and this departure of |f| from g our tilt is
 /// gravity's, whatever the speed: the autopilot's drift is measured there.
 const QUIET_RATE_RAD_S: f64 = 0.05;
@@ -111,8 +111,13 @@ impl Inertial {
             course: CourseYaw::default(),
             course_yaw: None,
             freshness: MagFreshness::default(),
+            // A lag is believed only when the sums single it out to 5 ms:
+            // on the simulated copter, whose compass error follows the
+            // battery current and so the manoeuvres, a looser bound took a
+            // 27 ms lag for a field without any.
             delay: DelayEstimator::new(DelayConfig {
                 mode,
+                max_sigma_s: 0.005,
                 ..DelayConfig::default()
             }),
             last_imu_s: None,
@@ -177,14 +182,21 @@ impl Inertial {
             {
                 // Per axis, as the tilt's variance is.
                 let gap2 = 0.5 * (angle::diff(t.roll_rad, r).powi(2) + (t.pitch_rad - p).powi(2));
-                let (ms, memory_s) = if self.gps_healthy() {
-                    (&mut self.own_tilt_ms_rad2, OWN_TILT_CHECK_S)
+                // Without GPS the mean starts from where it was with GPS:
+                // one sample is no evidence of a drift.
+                let (ms, memory_s, start) = if self.gps_healthy() {
+                    (&mut self.own_tilt_ms_rad2, OWN_TILT_CHECK_S, gap2)
                 } else {
-                    (&mut self.outage_gap_ms_rad2, AUTOPILOT_TILT_DEGRADE_S)
+                    let start = self.own_tilt_ms_rad2.unwrap_or(gap2);
+                    (
+                        &mut self.outage_gap_ms_rad2,
+                        AUTOPILOT_TILT_DEGRADE_S,
+                        start,
+                    )
                 };
                 if gap2.is_finite() {
                     let w = (dt / memory_s).min(1.0);
-                    let ms = ms.get_or_insert(gap2);
+                    let ms = ms.get_or_insert(start);
                     *ms += w * (gap2 - *ms);
                 }
             }

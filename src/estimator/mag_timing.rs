@@ -6,8 +6,10 @@
 //! stamp. Two parts:
 //!
 //! - [`MagFreshness`]: a vector identical to the previous one is not a new
-//!   sample. The first message that carries a new vector is the sample; its
-//!   stamp is the stamp of that first message.
+//!   sample, unless it comes when the compass's own rate says a new reading
+//!   is due (a still vehicle's quantised field can read the same twice). The
+//!   first message that carries a new vector is the sample; its stamp is the
+//!   stamp of that first message.
 //! - [`DelayEstimator`]: how much older than that stamp the field is,
 //!   learned from turning. For each candidate lag `D` (0–250 ms) it keeps the
 //!   squared difference between the magnetometer heading's change from one
@@ -62,8 +64,15 @@ pub struct MagFreshness {
     last_fresh_s: Option<f64>,
     /// Smoothed interval between fresh samples, s.
     interval_s: Option<f64>,
+    /// Smoothed interval between messages, s.
+    message_interval_s: Option<f64>,
     counters: FreshnessCounters,
 }
+
+/// Where messages come no faster than this share of the compass's interval,
+/// and a vector comes this share of it after the last reading, it is a
+/// reading of its own even if it is the same.
+const DUE_SHARE: f64 = 0.9;
 
 impl Default for MagFreshness {
     fn default() -> Self {
@@ -83,6 +92,7 @@ impl MagFreshness {
             last_t_s: None,
             last_fresh_s: None,
             interval_s: None,
+            message_interval_s: None,
             counters: FreshnessCounters::default(),
         }
     }
@@ -95,13 +105,32 @@ impl MagFreshness {
             self.counters.invalid += 1;
             return MagSample::Invalid;
         }
+        // Exact equality is the point: a re-sent vector is bit for bit the
+        // same. Where every message is a reading (RAW_IMU no faster than the
+        // compass), an equal one is a reading that happens to be the same.
+        let since = self.last_fresh_s.map(|t0| t_s - t0);
+        let step = self.last_t_s.map(|t0| t_s - t0);
+        if let Some(dt) = step.filter(|dt| *dt > 0.0 && *dt < self.hold_s) {
+            self.message_interval_s = Some(match self.message_interval_s {
+                Some(i) => i + 0.05 * (dt - i),
+                None => dt,
+            });
+        }
+        // Messages no faster than the compass: each one is a reading.
+        let due = match (since, self.interval_s, self.message_interval_s) {
+            (Some(dt), Some(i), Some(m)) => m >= DUE_SHARE * i && dt >= DUE_SHARE * i,
+            _ => false,
+        };
         self.last_t_s = Some(t_s);
-        // Exact equality is the point: a re-sent vector is bit for bit the same.
         if self.last_field == Some(field) {
-            let held = self.last_fresh_s.is_some_and(|t0| t_s - t0 > self.hold_s);
-            if held {
+            if since.is_some_and(|dt| dt > self.hold_s) {
                 self.counters.held += 1;
                 return MagSample::Held;
+            }
+            if due {
+                self.last_fresh_s = Some(t_s);
+                self.counters.fresh += 1;
+                return MagSample::Fresh;
             }
             self.counters.repeat += 1;
             return MagSample::Repeat;
@@ -500,6 +529,16 @@ mod tests {
         assert!((f.repeat_fraction().unwrap() - 0.8).abs() < 1e-12);
         // Unchanged for longer than the hold: held, not fresh.
         assert_eq!(f.classify(1.7, [209.0, 10.0, -400.0]), MagSample::Held);
+        // Messages at the compass's own rate: an equal vector is a reading.
+        let mut g = MagFreshness::default();
+        for k in 0..20 {
+            assert_eq!(
+                g.classify(f64::from(k) * 0.1, [1.0, 2.0, f64::from(k)]),
+                MagSample::Fresh
+            );
+        }
+        assert_eq!(g.classify(2.0, [1.0, 2.0, 19.0]), MagSample::Fresh);
+        assert_eq!(g.classify(2.02, [1.0, 2.0, 19.0]), MagSample::Repeat);
         assert_eq!(f.classify(1.0, [1.0, 1.0, 1.0]), MagSample::Invalid);
         assert_eq!(f.classify(1.8, [f64::NAN, 1.0, 1.0]), MagSample::Invalid);
     }

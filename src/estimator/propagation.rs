@@ -102,7 +102,7 @@ impl YawPropagation {
 
 /// Anchors older than this are moved up (to a time the gyro's history still
 /// holds, a little before the newest).
-const REANCHOR_AFTER_S: f64 = 60.0;
+const REANCHOR_AFTER_S: f64 = 20.0;
 const REANCHOR_LAG_S: f64 = 5.0;
 
 /// The yaw the fused heading is carried with: the propagated ATTITUDE yaw

@@ -11,6 +11,7 @@ mod fuzz_regressions;
 mod gsf;
 mod harness;
 mod imu;
+mod input;
 mod link_security;
 mod live;
 mod models;
