@@ -389,6 +389,8 @@ impl LiveCore {
             gps: self.bridge.gps_state().as_str(),
             training_samples: c.training_samples,
             innovation_rms_deg: self.bridge.innovation_rms_deg(),
+            mag_delay_ms: self.bridge.mag_delay_ms(),
+            mag_repeated: c.mag_repeated,
             ready: self.bridge.readiness().is_ok(),
             not_ready: self.bridge.readiness().err().map(|r| r.to_string()),
             sent: c.sent,
@@ -595,6 +597,10 @@ pub struct Status {
     pub gps: &'static str,
     pub training_samples: u64,
     pub innovation_rms_deg: Option<f64>,
+    /// The magnetometer delay in use (configured, or estimated; 0 while unknown), ms.
+    pub mag_delay_ms: f64,
+    /// RAW_IMU field vectors that repeated the previous one (not samples).
+    pub mag_repeated: u64,
     pub ready: bool,
     pub not_ready: Option<String>,
     pub sent: u64,
@@ -959,12 +965,13 @@ fn report_status(core: &LiveCore, cfg: &Config, saver: Option<&Saver>, throttle:
         s.state_fault = sv.fault.clone();
     }
     tracing::info!(
-        "status: link {}, GPS {}, trained {} samples, innovation RMS {}, {}, {} headings sent, {} received ({} malformed, {} unsigned and {} badly signed dropped)",
+        "status: link {}, GPS {}, trained {} samples, innovation RMS {}, magnetometer delay {:.0} ms, {}, {} headings sent, {} received ({} malformed, {} unsigned and {} badly signed dropped)",
         s.link,
         s.gps,
         s.training_samples,
         s.innovation_rms_deg
             .map_or("-".to_string(), |v| format!("{v:.2}°")),
+        s.mag_delay_ms,
         match &s.not_ready {
             None => "ready".to_string(),
             Some(why) => format!("not ready ({why})"),
