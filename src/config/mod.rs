@@ -101,6 +101,20 @@ pub enum SendPolicy {
     Always,
 }
 
+/// What carries the fused heading between magnetometer samples without GPS.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Carry {
+    /// ATTITUDE's yaw increments, as far as its yaw rate explains them. On
+    /// the EKF3 model's drifting gyro this measures best in the closed loop
+    /// (`cargo test --release --test it closed_loop -- --nocapture`).
+    #[default]
+    Attitude,
+    /// The gyro alone (RAW_IMU, its yaw-axis bias learned while GPS was
+    /// healthy): no part of an autopilot that follows our heading comes back.
+    Gyro,
+}
+
 /// How the heading's uncertainty is written into the pose covariance.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
 #[serde(rename_all = "snake_case")]
@@ -123,6 +137,7 @@ pub struct OutputConfig {
     pub rate_hz: f64,
     pub send: SendPolicy,
     pub covariance: CovarianceEncoding,
+    pub carry: Carry,
     /// STATUSTEXT notices and NAMED_VALUE_FLOAT values for the ground station
     /// (and the autopilot's log).
     pub notices: bool,
@@ -147,6 +162,7 @@ impl Default for OutputConfig {
             rate_hz: 10.0,
             send: SendPolicy::Auto,
             covariance: CovarianceEncoding::Auto,
+            carry: Carry::Attitude,
             notices: true,
             component_id: 197,
             fusion_tau_s: 15.0,

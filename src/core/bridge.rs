@@ -580,7 +580,7 @@ impl Bridge {
         if healthy {
             self.base
                 .to_attitude(t_att, att.yaw_rad, |a, t| inertial.carry(a, t));
-        } else {
+        } else if self.cfg.output.carry == crate::config::Carry::Gyro {
             self.base.to_gyro(t_att, att.yaw_rad);
         }
     }

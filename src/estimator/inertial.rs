@@ -19,8 +19,8 @@ use crate::estimator::mag_timing::{
 };
 use crate::estimator::samples::{GpsReport, ImuSample, VehicleKind};
 use crate::estimator::tilt::{
-    self, CentripetalAid, Tilt, TiltChoice, TiltFilter, AUTOPILOT_TILT_SIGMA_WITHOUT_GPS_RAD,
-    AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD,
+    self, CentripetalAid, SpeedAid, Tilt, TiltChoice, TiltConfig, TiltFilter,
+    AUTOPILOT_TILT_SIGMA_WITHOUT_GPS_RAD, AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD,
 };
 
 /// How long our tilt is kept, to pair it with a magnetometer sample's time.
@@ -128,7 +128,12 @@ impl Inertial {
         }
     }
 
+    /// A rover's tilt filter also carries its speed, so that a turn's
+    /// sideways force is told from a tilt without GPS too.
     pub fn set_vehicle(&mut self, vehicle: VehicleKind) {
+        if vehicle == VehicleKind::Ground && self.vehicle != VehicleKind::Ground {
+            self.tilt = TiltFilter::new(TiltConfig::ground());
+        }
         self.vehicle = vehicle;
     }
 
@@ -170,8 +175,12 @@ impl Inertial {
             .filter(|_| self.vehicle.moves_where_it_points())
             .map(|(_, v)| CentripetalAid { speed_m_s: v });
         if let Some(dt) = dt {
-            self.tilt
-                .update(dt, imu.gyro_rad_s, imu.specific_force_m_s2, aid);
+            self.tilt.update(
+                dt,
+                imu.gyro_rad_s,
+                imu.specific_force_m_s2,
+                SpeedAid::from(aid),
+            );
         }
         if let Some(t) = self.tilt.attitude() {
             let rate = norm(imu.gyro_rad_s);

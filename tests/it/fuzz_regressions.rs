@@ -56,8 +56,10 @@ fn the_harnesses_pass_on_good_input() {
     assert_eq!(harness::core(&[]), 0);
     let mut input = (slice.len() as u16).to_be_bytes().to_vec();
     input.extend_from_slice(slice);
-    // No choices: the first model (raw), heading only in outages: none here.
-    assert_eq!(harness::core(&input), 0);
+    // No choices: the default send policy ("auto") on this ArduPilot log
+    // streams the heading once the model is ready, about 25 s in: the last
+    // few seconds of the slice carry headings, each checked.
+    assert!(harness::core(&input) > 0);
     // Choices: the paper model, send always, ready at once, no wavelet, no
     // forced outage: headings go out, and each is checked.
     let mut ready = input.clone();

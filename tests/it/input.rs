@@ -264,7 +264,8 @@ fn given_attitude_carrying_the_compass_error_on_a_gentle_course_when_trained_the
 fn given_an_autopilot_that_follows_what_we_send_when_gps_is_lost_then_the_sent_heading_does_not_degrade(
 ) {
     let recs = simulated(Scenario::CarLoop, 600.0, vec![(480.0, 600.0)]);
-    let cfg = Config::default();
+    let mut cfg = Config::default();
+    cfg.output.carry = magbridge::config::Carry::Gyro;
     let (alone, _, _) = play(&recs, &cfg, |_, _, _| {});
     // In the outage ATTITUDE.yaw is what we sent half a second before.
     let (followed, _, _) = play(&recs, &cfg, |a, seen, log_s| {

@@ -44,12 +44,13 @@ const GOLDEN: &[(&str, u64, u64, u64, u64, u64, u64)] = &[
         121,
         0,
     ),
-    ("car-loop_seed1.tlog", 25200, 0, 0, 6000, 5899, 5060),
-    ("car-loop_seed2_gpsloss.tlog", 25200, 0, 0, 6000, 4899, 5084),
+    ("car-loop_seed1.tlog", 25200, 0, 0, 6000, 5899, 5750),
+    ("car-loop_seed2_gpsloss.tlog", 25200, 0, 0, 6000, 4899, 5750),
     // The codelever copter sat 100 s facing one way, so the model is ready
     // at that heading; its first GPS loss (125–136 s) comes as it takes off
-    // and sends 74 headings (2.7° RMS against 9.5° raw) before the errors
-    // in the sectors it turns to withhold the rest.
+    // and sends (2.7° RMS against 9.5° raw) until the errors in the sectors
+    // it turns to withhold the rest; with `auto` it also sends while GPS is
+    // good at the headings it has learned.
     (
         "codelever_copter_2013-10-13_1658.tlog",
         16187,
@@ -57,7 +58,7 @@ const GOLDEN: &[(&str, u64, u64, u64, u64, u64, u64)] = &[
         0,
         662,
         404,
-        74,
+        161,
     ),
     (
         "codelever_copter_2013-10-13_1831.tlog",
@@ -74,9 +75,9 @@ const GOLDEN: &[(&str, u64, u64, u64, u64, u64, u64)] = &[
     // trained). Its own χ² gate refuses more of the codelever copter's
     // tumbling first minutes than the paper net did (404, paper 484; 406
     // before the fit's memory was counted in seconds).
-    ("copter-survey_seed1.tlog", 49800, 0, 0, 30000, 29495, 5166),
-    ("figure8_seed1.tlog", 46200, 0, 0, 15000, 14749, 5707),
-    ("plane-orbit_seed1.tlog", 46200, 0, 0, 15000, 14749, 5650),
+    ("copter-survey_seed1.tlog", 49800, 0, 0, 30000, 29495, 5870),
+    ("figure8_seed1.tlog", 46200, 0, 0, 15000, 14749, 5840),
+    ("plane-orbit_seed1.tlog", 46200, 0, 0, 15000, 14749, 5840),
 ];
 
 #[test]
