@@ -4,10 +4,13 @@
 Reads the input log and the --sent tlog that `magbridge replay` wrote, and
 checks, without trusting magbridge's own parser or report:
   - the sent file holds exactly the VISION_POSITION_ESTIMATE count the report claims;
-  - every sent message is well formed (component 197, finite zero position,
-    positive yaw variance at covariance index 20) and falls inside an outage;
-  - the sent yaw, against the log's SIMSTATE truth interpolated at the record
-    time, has the RMS the report claims (within 0.25 deg) and at most MAX_RMS.
+  - every sent heading is well formed (component 197, finite zero position,
+    positive yaw variance at covariance index 20); every ODOMETRY is the
+    keep-alive ArduPilot counts but never fuses (frames 20/12, quality -1) and
+    comes before the first heading; the rest is NAMED_VALUE_FLOAT and STATUSTEXT;
+  - the yaw sent inside the outages, against the log's SIMSTATE truth
+    interpolated at the record time, has the RMS the report claims (within
+    0.25 deg) and at most MAX_RMS.
 
 usage: check_sent.py INPUT.tlog SENT.tlog REPORT.json MAX_RMS_DEG
 """
@@ -43,20 +46,29 @@ def main():
 
     outages = [(o["start_s"], o["end_s"]) for o in report["outages"]]
     s = mavutil.mavlink_connection(sent, dialect="ardupilotmega")
-    errs, n = [], 0
+    errs, n, keepalives = [], 0, 0
     while True:
         msg = s.recv_match()
         if msg is None:
             break
         if msg.get_type() == "BAD_DATA":
             raise AssertionError(f"{sent}: bad data {msg}")
-        assert msg.get_type() == "VISION_POSITION_ESTIMATE", msg.get_type()
-        n += 1
+        kind = msg.get_type()
         assert msg.get_srcComponent() == 197, msg.get_srcComponent()
+        if kind == "ODOMETRY":
+            assert n == 0, "a keep-alive after the first heading"
+            assert (msg.frame_id, msg.child_frame_id, msg.quality) == (20, 12, -1), msg
+            keepalives += 1
+            continue
+        if kind in ("NAMED_VALUE_FLOAT", "STATUSTEXT"):
+            continue
+        assert kind == "VISION_POSITION_ESTIMATE", kind
+        n += 1
         assert (msg.x, msg.y, msg.z) == (0.0, 0.0, 0.0)
         assert msg.covariance[20] > 0 and math.isfinite(msg.covariance[20])
         t = msg._timestamp - first
-        assert any(a - 1e-3 <= t <= b + 1.0 for a, b in outages), f"sent at {t:.2f} s outside outages {outages}"
+        if not any(a - 1e-3 <= t <= b + 1.0 for a, b in outages):
+            continue
         i = bisect.bisect_left(truth_t, msg._timestamp)
         if i == 0 or i == len(truth_t):
             continue
@@ -71,7 +83,7 @@ def main():
     rms = math.sqrt(sum(e * e for e in errs) / len(errs))
     mx = max(abs(e) for e in errs)
     rep = report["sent_heading_error_deg"]["rms"]
-    print(f"pymavlink: {n} headings sent, RMS {rms:.3f} deg, max {mx:.3f} deg (report: RMS {rep:.3f})")
+    print(f"pymavlink: {keepalives} keep-alives, {n} headings sent ({len(errs)} in outages), RMS {rms:.3f} deg, max {mx:.3f} deg (report: RMS {rep:.3f})")
     assert abs(rms - rep) <= 0.25, f"RMS from the sent file {rms:.3f} vs report {rep:.3f}"
     assert rms <= max_rms, f"RMS {rms:.3f} deg above {max_rms}"
     print("1 passed, 0 failed")

@@ -4,8 +4,9 @@
 Plays a .tlog with a real GPS loss over UDP at SPEED x real time to
 `magbridge run`, answers COMMAND_LONG with COMMAND_ACK, and checks what comes
 back against the log's SIMSTATE truth: heartbeats from component 197 of type
-18, interval requests for RAW_IMU, ATTITUDE and GPS_RAW_INT, headings at
->= 8 Hz of log time through the outage with RMS <= 1.5 deg, source set 2
+18, interval requests for RAW_IMU, ATTITUDE and GPS_RAW_INT, a stream from
+the start (the ODOMETRY keep-alive, then headings) with no gap over 0.3 s of
+log time, headings at >= 8 Hz of log time through the outage with RMS <= 1.5 deg, source set 2
 within 2 s of the outage's start and set 1 after it, exit 0 on SIGTERM.
 
 With --sign PASSPHRASE the bridge is given the passphrase as its
@@ -86,7 +87,8 @@ def main():
             setup_signing(parser, key, sign_outgoing=False)
         if mode == "sign":
             setup_signing(ours, key, sign_outgoing=True)
-        got = {"hb": [], "interval": [], "sets": [], "vpe": [], "bad": 0, "signed": 0}
+        got = {"hb": [], "interval": [], "sets": [], "vpe": [], "odometry": [], "stream": [],
+               "bad": 0, "signed": 0}
         state = {"log_s": 0.0}
 
         def handle(buf):
@@ -109,6 +111,10 @@ def main():
                     sock.sendto(ack.pack(ours), peer)
                 elif t == "VISION_POSITION_ESTIMATE":
                     got["vpe"].append((state["log_s"], m.usec * 1e-6, m.yaw))
+                    got["stream"].append(state["log_s"])
+                elif t == "ODOMETRY":
+                    got["odometry"].append((state["log_s"], m.frame_id, m.child_frame_id, m.quality))
+                    got["stream"].append(state["log_s"])
 
         handle(data)
         mlog = mavutil.mavlink_connection(log, dialect="ardupilotmega")
@@ -203,12 +209,24 @@ def main():
         tt = [x[0] for x in truth]
         import bisect
 
+        # From the first heartbeat on, a stream ArduPilot's VisOdom counts
+        # (healthy for 300 ms after each message): the keep-alive until the
+        # model is ready, never fused (frames LOCAL_FRD/BODY_FRD, quality -1),
+        # then headings.
+        first_vpe = got["vpe"][0][0] if got["vpe"] else float("inf")
+        if any(o[1:] != (20, 12, -1) for o in got["odometry"]):
+            failures.append(f"keep-alives not 20/12/-1: {set(o[1:] for o in got['odometry'])}")
+        if any(o[0] > first_vpe for o in got["odometry"]):
+            failures.append("a keep-alive after the first heading")
+        stream = got["stream"]
+        gap = max((y - x for x, y in zip(stream, stream[1:])), default=float("inf"))
+        if not stream or stream[0] > 5.0 or gap > 0.3:
+            failures.append(f"stream from {stream[0] if stream else None} s, largest gap {gap:.2f} s of log time")
         errs, inside = [], 0
         for log_s, boot_s, yaw in got["vpe"]:
-            if log_s < a:
-                failures.append(f"heading at {log_s:.1f} s, before the outage")
-                break
-            inside += log_s < b
+            if not a <= log_s < b:
+                continue
+            inside += 1
             i = bisect.bisect_left(tt, boot_s)
             if 0 < i < len(truth) and truth[i][0] - truth[i - 1][0] < 1.0:
                 (t0_, y0), (t1_, y1) = truth[i - 1], truth[i]
@@ -227,7 +245,8 @@ def main():
             failures.append(f"source sets {sets} for outage {a:.1f}-{b:.1f} s")
         print(f"pymavlink peer{', signed' if mode else ''}: {log} at {speed:g}x: "
               f"{got['signed']} signed packets from the bridge, {got['bad']} not, {len(hb)} heartbeats (197/18), "
-              f"intervals {got['interval']}, outage {a:.1f}-{b:.1f} s, {len(got['vpe'])} headings "
+              f"intervals {got['interval']}, {len(got['odometry'])} keep-alives, "
+              f"outage {a:.1f}-{b:.1f} s, {len(got['vpe'])} headings "
               f"({rate:.1f} Hz in the outage), RMS {rms:.2f} deg / max {mx:.2f} deg (n = {len(errs)}), "
               f"source sets {[(round(t, 1), s) for t, s in sets]}, exit {rc} "
               f"{time.monotonic() - t_term:.2f} s after SIGTERM")
