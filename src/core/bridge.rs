@@ -1034,7 +1034,11 @@ impl Bridge {
                 )
             }
             _ => {
-                self.push_out(out, output::odometry_keepalive(boot_us, self.reset_counter));
+                let attitude = self
+                    .latest_attitude
+                    .map(|a| (a.roll_rad, a.pitch_rad, a.yaw_rad));
+                let keepalive = output::odometry_keepalive(boot_us, attitude, self.reset_counter);
+                self.push_out(out, keepalive);
                 self.counters.keepalive_sent += 1;
                 return;
             }

@@ -155,18 +155,29 @@ pub fn vision_position_estimate(
 /// VisOdom health but passed neither to the position/yaw nor the velocity
 /// path. Should the quality be ignored (a MAVLink 1 link drops the extension
 /// field; `VISO_QUAL_MIN = -1`), the velocities and angular rates are NaN,
-/// which EKF3 drops; the pose is the identity at the origin, and the NaN in
-/// both covariances' first element makes ArduPilot take its VISO_*_M_NSE
-/// noise instead of reading the rest.
-pub fn odometry_keepalive(usec: u64, reset_counter: u8) -> MavMessage {
+/// which EKF3 drops; the pose is at the origin with the autopilot's own
+/// attitude (`attitude_rad`: roll, pitch, yaw of its newest ATTITUDE; the
+/// identity before one), so that a firmware that ignores the quality and
+/// resets its yaw to it at a switch to an ExternalNav yaw set resets it to
+/// what it already was; the NaN in both covariances' first element makes
+/// ArduPilot take its VISO_*_M_NSE noise instead of reading the rest.
+pub fn odometry_keepalive(
+    usec: u64,
+    attitude_rad: Option<(f64, f64, f64)>,
+    reset_counter: u8,
+) -> MavMessage {
     let mut unknown = [0f32; 21];
     unknown[0] = f32::NAN;
+    let q = attitude_rad
+        .map(|(r, p, y)| quaternion_from_euler(r, p, y))
+        .filter(|q| q.iter().all(|v| v.is_finite()))
+        .unwrap_or([1.0, 0.0, 0.0, 0.0]);
     MavMessage::ODOMETRY(ODOMETRY_DATA {
         time_usec: usec,
         x: 0.0,
         y: 0.0,
         z: 0.0,
-        q: [1.0, 0.0, 0.0, 0.0],
+        q,
         vx: f32::NAN,
         vy: f32::NAN,
         vz: f32::NAN,
@@ -183,9 +194,40 @@ pub fn odometry_keepalive(usec: u64, reset_counter: u8) -> MavMessage {
     })
 }
 
+/// The quaternion (w, x, y, z) of a ZYX (yaw, pitch, roll) rotation, body to NED.
+fn quaternion_from_euler(roll_rad: f64, pitch_rad: f64, yaw_rad: f64) -> [f32; 4] {
+    let (sr, cr) = (0.5 * roll_rad).sin_cos();
+    let (sp, cp) = (0.5 * pitch_rad).sin_cos();
+    let (sy, cy) = (0.5 * yaw_rad).sin_cos();
+    [
+        (cr * cp * cy + sr * sp * sy) as f32,
+        (sr * cp * cy - cr * sp * sy) as f32,
+        (cr * sp * cy + sr * cp * sy) as f32,
+        (cr * cp * sy - sr * sp * cy) as f32,
+    ]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn given_the_autopilots_attitude_the_keepalive_carries_its_yaw_back() {
+        let (r, p, y) = (0.1, -0.2, 2.5);
+        let MavMessage::ODOMETRY(o) = odometry_keepalive(1, Some((r, p, y)), 0) else {
+            panic!("not ODOMETRY");
+        };
+        let [w, x, qy, z] = o.q.map(f64::from);
+        // The ZYX yaw back out of the quaternion, as ArduPilot's to_euler does.
+        let yaw = (2.0 * (w * z + x * qy)).atan2(1.0 - 2.0 * (qy * qy + z * z));
+        let roll = (2.0 * (w * x + qy * z)).atan2(1.0 - 2.0 * (x * x + qy * qy));
+        let pitch = (2.0 * (w * qy - z * x)).asin();
+        assert!((yaw - y).abs() < 1e-6 && (roll - r).abs() < 1e-6 && (pitch - p).abs() < 1e-6);
+        let MavMessage::ODOMETRY(o) = odometry_keepalive(1, Some((f64::NAN, 0.0, 0.0)), 0) else {
+            panic!("not ODOMETRY");
+        };
+        assert_eq!(o.q, [1.0, 0.0, 0.0, 0.0]);
+    }
 
     /// ArduPilot's angErr as releases up to 4.6 compute it (GCS_Common).
     fn ang_err_cbrt(c: &[f32; 21]) -> f64 {
@@ -258,7 +300,7 @@ mod tests {
 
     #[test]
     fn the_keepalive_is_counted_by_ardupilot_and_never_fused() {
-        let MavMessage::ODOMETRY(o) = odometry_keepalive(1_000_000, 3) else {
+        let MavMessage::ODOMETRY(o) = odometry_keepalive(1_000_000, None, 3) else {
             panic!("wrong message")
         };
         // The frame pair ArduPilot's handle_odometry accepts (20, 12).
