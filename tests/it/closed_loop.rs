@@ -107,11 +107,9 @@ fn given_the_same_options_when_the_closed_loop_runs_twice_then_the_reports_are_i
 }
 
 /// The in-project acceptance of the work on how ArduPilot consumes our
-/// heading: it needs the core to stream a keep-alive from boot, carry the
-/// heading with the gyro in the outage, time the magnetometer and send
-/// notices.
+/// heading.
 #[test]
-#[ignore = "fails with today's core (outage 2.07° RMS / 4.43° max on seed 1, arms only at 610 s, no STATUSTEXT): holds once the input- and output-side core changes land"]
+#[ignore = "the autopilot's outage yaw is 1.92° RMS (seed 1) and 3.14° (seed 2), the sent heading grows through the outage (1.0° -> 2.5° on seed 1); arming at 30 s and the STATUSTEXTs hold"]
 fn given_the_rover_course_when_the_core_closes_the_loop_then_the_autopilot_yaw_is_within_1_deg_rms_through_the_outage(
 ) {
     for seed in [1, 2] {
