@@ -1,4 +1,4 @@
-//! Magnetic anomalies (issue 4, part 7): a field whose magnitude or
+//! Magnetic anomalies: a field whose magnitude or
 //! inclination departs from the World Magnetic Model, and from what was
 //! learned while GPS was healthy, by more than a margin (a steel bridge,
 //! another vehicle, a power line).

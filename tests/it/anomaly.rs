@@ -1,4 +1,4 @@
-//! A magnetic anomaly during a GPS outage (issue 4, part 7): the variance
+//! A magnetic anomaly during a GPS outage: the variance
 //! sent inflates, output stops while the field is far off, and resumes
 //! after; no heading sent in or near the anomaly is off by more than 3σ.
 

@@ -1,4 +1,4 @@
-//! Disk faults (issue 5, part 7): a state dir that fills up, turns read-only,
+//! Disk faults: a state dir that fills up, turns read-only,
 //! is deleted or replaced while the bridge runs: heading output goes on, the
 //! fault is reported at most once a minute (log line and status file), and
 //! saving resumes when it can. And `kill -9` at random moments while the real

@@ -1,4 +1,4 @@
-//! Only the autopilot is believed (issue 5, parts 4 and 5): the real
+//! Only the autopilot is believed: the real
 //! `live::run` against the stand-in autopilot with a second peer on the same
 //! UDP link that sends poisoned telemetry and fake command acks, under
 //! another system id, another component id, or (with signing required) the

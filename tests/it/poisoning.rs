@@ -1,4 +1,4 @@
-//! A poisoned reference cannot teach it nonsense (issue 5, part 3).
+//! A poisoned reference cannot teach it nonsense.
 //!
 //! The bundled simulator log of the car loop is replayed clean and with one
 //! kind of poison at a time, built here from the clean log (nothing big is

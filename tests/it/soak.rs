@@ -1,4 +1,4 @@
-//! Load and soak (issue 5, part 6): the real binary (`magbridge run`) fed an
+//! Load and soak: the real binary (`magbridge run`) fed an
 //! accelerated flight at 100× real time: RAW_IMU at 200 Hz, ATTITUDE at
 //! 10 Hz, GPS_RAW_INT at 5 Hz with a 60 s GPS outage every 15 minutes, and
 //! 1000 messages/s of traffic the bridge has no use for (VFR_HUD,

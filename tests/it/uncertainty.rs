@@ -1,13 +1,12 @@
-//! The uncertainty sent (issue 4, part 6), scored against the simulator's
-//! truth through real outages (the autopilot's yaw drifting, then swinging
-//! back when GPS returns), three seeds per scenario, the default model.
+//! The uncertainty sent, scored against the simulator's truth through real
+//! outages (the autopilot's yaw drifting, then swinging back when GPS
+//! returns), three seeds per scenario, the default model.
 //!
-//! The issue's band is 60–75 % of sent headings within 1σ and ≥ 93 % within
-//! 2σ. Measured on these seeds (pooled): copter survey 84 % / 100 %, car loop
-//! 54 % / 84 %. The copter meets the 2σ target and is conservative at 1σ; the car loop misses both: its outage error is a heading-dependent
-//! bias that the errors seen while training do not show. The car's bounds
-//! below guard that level, they are not the target (README, Accuracy:
-//! Uncertainty).
+//! The band aimed at is 60–80 % of sent headings within 1σ and ≥ 93 % within
+//! 2σ. The copter survey meets the 2σ target and is asserted at it; the car
+//! loop misses both: its outage error is a heading-dependent bias that the
+//! errors seen while training do not show, so its bounds below guard the
+//! measured level and are not the target.
 
 use crate::common;
 

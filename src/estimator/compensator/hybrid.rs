@@ -1,5 +1,4 @@
-//! The field calibration, then a heading-residual model on what it leaves
-//! (issue 4, part 3).
+//! The field calibration, then a heading-residual model on what it leaves.
 //!
 //! # Model
 //! ```text

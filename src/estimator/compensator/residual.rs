@@ -1,4 +1,4 @@
-//! A wrap-safe residual network (issue 4, part 1): a correction `δ` added to
+//! A wrap-safe residual network: a correction `δ` added to
 //! the raw heading, from the heading's harmonics, the tilt, the field's
 //! departure from the WMM and the battery current.
 //!
