@@ -188,7 +188,6 @@ pub struct Bridge {
     cfg: Config,
     clock: BootClock,
     autopilot: Option<(u8, u8)>,
-    px4: bool,
     raw_imu_seen: bool,
     attitudes: AttitudeHistory,
     latest_attitude: Option<telemetry::AttitudeSample>,
@@ -250,7 +249,6 @@ impl Bridge {
             clock: BootClock::default(),
             autopilot: (cfg.input.system_id != 0 && cfg.input.component_id != 0)
                 .then_some((cfg.input.system_id, cfg.input.component_id)),
-            px4: false,
             raw_imu_seen: false,
             attitudes: AttitudeHistory::new(cfg.input.max_attitude_age_s),
             latest_attitude: None,
@@ -467,7 +465,6 @@ impl Bridge {
                     || self.cfg.input.component_id == hb.component_id)
             {
                 self.autopilot = Some((hb.system_id, hb.component_id));
-                self.px4 = hb.is_px4;
                 self.firmware = Some(if hb.is_ardupilot {
                     Firmware::ArduPilot
                 } else if hb.is_px4 {
@@ -587,7 +584,7 @@ impl Bridge {
 
     /// RAW_IMU's gyro and accelerometer (HIGHRES_IMU's on PX4 without one).
     fn on_imu(&mut self, id: CompassId, imu: ImuSample) {
-        let wanted = id == CompassId::RawImu || (self.px4 && !self.raw_imu_seen);
+        let wanted = id == CompassId::RawImu || (self.px4() && !self.raw_imu_seen);
         let Some(boot_s) = imu.boot_s.filter(|_| wanted) else {
             return;
         };
@@ -657,7 +654,7 @@ impl Bridge {
         if !telemetry::compass_matches(
             self.cfg.input.compass,
             m.compass,
-            self.px4,
+            self.px4(),
             self.raw_imu_seen,
         ) {
             return;
@@ -1163,6 +1160,10 @@ impl Bridge {
     /// The autopilot's firmware, once its heartbeat is seen.
     pub fn firmware(&self) -> Option<Firmware> {
         self.firmware
+    }
+
+    fn px4(&self) -> bool {
+        self.firmware == Some(Firmware::Px4)
     }
 
     /// Forgets the learned model (a reset): the heading may jump, so the

@@ -9,6 +9,7 @@ use mavlink::dialects::ardupilotmega::{GpsFixType, MavAutopilot, MavMessage, Mav
 use mavlink::MavHeader;
 
 use crate::config::CompassSource;
+use crate::estimator::heading;
 pub use crate::estimator::samples::{
     AttitudeSample, CompassId, GpsReport, ImuSample, MagSample, PositionSample, TruthSample,
     VehicleKind,
@@ -217,13 +218,9 @@ fn vehicle_kind(t: MavType) -> VehicleKind {
     }
 }
 
-/// ψ̇ from roll, pitch and the body rates q, r (ZYX Euler kinematics).
+/// ψ̇ from roll, pitch and the body rates q, r; NaN beyond about ±84° pitch.
 fn euler_yaw_rate(roll: f64, pitch: f64, q: f64, r: f64) -> f64 {
-    let c = pitch.cos();
-    if c.abs() < 0.1 {
-        return f64::NAN;
-    }
-    (q * roll.sin() + r * roll.cos()) / c
+    heading::euler_yaw_rate_rad_s(q, r, roll, pitch, 0.1).unwrap_or(f64::NAN)
 }
 
 fn fix_type_number(f: GpsFixType) -> u8 {

@@ -17,6 +17,7 @@ use std::collections::VecDeque;
 
 use crate::estimator::angle::diff;
 use crate::estimator::gsf_yaw::YawEstimate;
+use crate::estimator::heading;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct CourseYawConfig {
@@ -121,15 +122,10 @@ impl Default for CourseYaw {
     }
 }
 
-/// Earth-frame yaw rate ψ̇ = (q sin φ + r cos φ) / cos θ from body FRD rates; `None` for
-/// non-finite input or near ±90° pitch, where it is undefined.
+/// Earth-frame yaw rate from body FRD rates (see
+/// [`heading::euler_yaw_rate_rad_s`]); `None` beyond about ±80° pitch.
 pub fn earth_yaw_rate_rad_s(gyro_rad_s: [f64; 3], roll_rad: f64, pitch_rad: f64) -> Option<f64> {
-    let cos_pitch = pitch_rad.cos();
-    if !(cos_pitch.is_finite() && cos_pitch > 0.17) {
-        return None;
-    }
-    let rate = (gyro_rad_s[1] * roll_rad.sin() + gyro_rad_s[2] * roll_rad.cos()) / cos_pitch;
-    rate.is_finite().then_some(rate)
+    heading::euler_yaw_rate_rad_s(gyro_rad_s[1], gyro_rad_s[2], roll_rad, pitch_rad, 0.17)
 }
 
 impl CourseYaw {

@@ -37,6 +37,24 @@ pub fn ned_to_body(v_ned: [f64; 3], roll_rad: f64, pitch_rad: f64, yaw_rad: f64)
     ]
 }
 
+/// Earth-frame yaw rate ψ̇ = (q sin φ + r cos φ) / cos θ from the body FRD
+/// rates q, r (ZYX Euler kinematics); `None` for non-finite input, or where
+/// cos θ is below `min_cos_pitch`, near ±90° pitch, where it is undefined.
+pub fn euler_yaw_rate_rad_s(
+    q_rad_s: f64,
+    r_rad_s: f64,
+    roll_rad: f64,
+    pitch_rad: f64,
+    min_cos_pitch: f64,
+) -> Option<f64> {
+    let cos_pitch = pitch_rad.cos();
+    if !(cos_pitch.is_finite() && cos_pitch >= min_cos_pitch) {
+        return None;
+    }
+    let rate = (q_rad_s * roll_rad.sin() + r_rad_s * roll_rad.cos()) / cos_pitch;
+    rate.is_finite().then_some(rate)
+}
+
 /// Magnetic heading of a body-frame field at the given roll and pitch, in (−π, π].
 pub fn magnetic_heading(field_body: [f64; 3], roll_rad: f64, pitch_rad: f64) -> f64 {
     let [xh, yh, _] = level_field(field_body, roll_rad, pitch_rad);
