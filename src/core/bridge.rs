@@ -31,6 +31,7 @@ use crate::estimator::propagation::{BaseTrack, Check};
 use crate::estimator::readiness::{NotReady, Readiness};
 use crate::estimator::reference::TrainingReference;
 use crate::estimator::reference_guard::{PositionGuard, PositionSource, ReferenceGuard};
+use crate::estimator::tilt::TiltChoice;
 use crate::estimator::wavelet::WaveletDenoiser;
 
 /// A message for the autopilot.
@@ -50,6 +51,8 @@ pub struct MagEvent {
     pub compensated: Estimate,
     /// ATTITUDE yaw interpolated to the sample's time.
     pub reference_rad: f64,
+    /// The roll and pitch the field was levelled with, and whose they were.
+    pub tilt: TiltChoice,
     pub gps: GpsState,
     pub trained: bool,
     /// What the anomaly check made of this sample's field.
@@ -68,6 +71,8 @@ pub enum Event {
     /// The simulator's true attitude arrived (evaluation only).
     Truth {
         t_s: f64,
+        roll_rad: f64,
+        pitch_rad: f64,
         yaw_rad: f64,
     },
     /// GPS health changed; `ready` says whether heading will be sent.
@@ -520,6 +525,8 @@ impl Bridge {
             Some(Telemetry::Battery { current_a }) => self.current_a = Some(current_a),
             Some(Telemetry::Truth(t)) => obs.event(&Event::Truth {
                 t_s: self.clock.now_s(),
+                roll_rad: t.roll_rad,
+                pitch_rad: t.pitch_rad,
                 yaw_rad: t.yaw_rad,
             }),
         }
@@ -569,7 +576,8 @@ impl Bridge {
     /// what we send), each hand-over continuous at the newest ATTITUDE.
     fn switch_base(&mut self, healthy: bool) {
         let t_s = self.clock.now_s();
-        self.inertial.set_gps_healthy(t_s, healthy);
+        let forced = self.forced();
+        self.inertial.set_gps_healthy(t_s, healthy, forced);
         let Some(att) = self.latest_attitude else {
             return;
         };
@@ -891,6 +899,7 @@ impl Bridge {
             raw_rad: raw,
             compensated,
             reference_rad: att.yaw_rad,
+            tilt,
             gps,
             trained,
             anomaly: verdict,

@@ -32,6 +32,9 @@ const MAX_COURSE_AGE_S: f64 = 0.5;
 /// Without a velocity source the autopilot's roll and pitch drift apart from
 /// the truth over about this long (3–4.4° after one to two minutes measured).
 const AUTOPILOT_TILT_DEGRADE_S: f64 = 60.0;
+/// Memory of the gap between the autopilot's tilt and ours without GPS, s:
+/// its drift changes over tens of seconds.
+const OUTAGE_GAP_MEMORY_S: f64 = 10.0;
 /// The increment the gyro may be asked for past its last sample (it
 /// extrapolates with the last rate that far).
 const MAX_CARRY_AHEAD_S: f64 = 0.1;
@@ -39,10 +42,6 @@ const MAX_CARRY_AHEAD_S: f64 = 0.1;
 /// sample waiting for its attitude and the base track's anchor (moved up
 /// every 20 s).
 const GYRO_HISTORY_S: f64 = 40.0;
-/// Below this turn rate and this departure of |f| from g our tilt is
-/// gravity's, whatever the speed: the autopilot's drift is measured there.
-const QUIET_RATE_RAD_S: f64 = 0.05;
-const QUIET_FORCE_M_S2: f64 = 0.3;
 /// The autopilot's tilt counts as drifted once it is this far (RMS per
 /// axis) beyond how far ours was from it with GPS: less is within what
 /// braking and turning do to ours unaided.
@@ -85,6 +84,8 @@ pub struct Inertial {
     own_tilt_ms_rad2: Option<f64>,
     /// The same without GPS: what it grew to says how far the autopilot's drifted.
     outage_gap_ms_rad2: Option<f64>,
+    /// GPS is lost to us but not to the autopilot.
+    autopilot_aided: bool,
 }
 
 impl Inertial {
@@ -125,6 +126,7 @@ impl Inertial {
             lost_since_s: None,
             own_tilt_ms_rad2: None,
             outage_gap_ms_rad2: None,
+            autopilot_aided: false,
         }
     }
 
@@ -142,7 +144,10 @@ impl Inertial {
     }
 
     /// GPS became healthy, or stopped being healthy, at `t_s`.
-    pub fn set_gps_healthy(&mut self, t_s: f64, healthy: bool) {
+    /// `autopilot_aided`: the autopilot still has its GPS (an outage forced
+    /// on a recording), so its tilt does not degrade.
+    pub fn set_gps_healthy(&mut self, t_s: f64, healthy: bool, autopilot_aided: bool) {
+        self.autopilot_aided = !healthy && autopilot_aided;
         match (healthy, self.lost_since_s) {
             (true, _) => {
                 self.lost_since_s = None;
@@ -184,23 +189,38 @@ impl Inertial {
         }
         if let Some(t) = self.tilt.attitude() {
             let rate = norm(imu.gyro_rad_s);
-            let quiet = rate < QUIET_RATE_RAD_S
-                && (norm(imu.specific_force_m_s2) - tilt::GRAVITY_M_S2).abs() < QUIET_FORCE_M_S2;
-            if let (Some((r, p)), Some(dt), true) =
-                (autopilot_tilt, dt, quiet || self.gps_healthy())
-            {
+            // A turn's force the filter cannot explain: none with a speed
+            // aid; a ground filter's own speed state explains it to within
+            // that speed's σ; otherwise an assumed speed.
+            let unexplained_speed = if aid.is_some() {
+                0.0
+            } else if let Some(v) = self.tilt.speed() {
+                v.variance_m2_s2.max(0.0).sqrt()
+            } else {
+                self.speed
+                    .map_or(UNAIDED_SPEED_M_S, |s| s.1.max(UNAIDED_SPEED_M_S))
+            };
+            let turning = (rate * unexplained_speed / tilt::GRAVITY_M_S2)
+                .atan()
+                .powi(2);
+            let own_variance = t.variance_rad2.max(turning);
+            if let (Some((r, p)), Some(dt)) = (autopilot_tilt, dt) {
                 // Per axis, as the tilt's variance is.
                 let gap2 = 0.5 * (angle::diff(t.roll_rad, r).powi(2) + (t.pitch_rad - p).powi(2));
-                // Without GPS the mean starts from where it was with GPS:
-                // one sample is no evidence of a drift.
-                let (ms, memory_s, start) = if self.gps_healthy() {
-                    (&mut self.own_tilt_ms_rad2, OWN_TILT_CHECK_S, gap2)
+                // With GPS the gap is how far ours is from a good tilt.
+                // Without it, what ours cannot explain by its own variance
+                // is the autopilot's drift; the mean starts from where it was
+                // with GPS: one sample is no evidence of a drift.
+                let (ms, memory_s, start, gap2) = if self.gps_healthy() {
+                    (&mut self.own_tilt_ms_rad2, OWN_TILT_CHECK_S, gap2, gap2)
                 } else {
                     let start = self.own_tilt_ms_rad2.unwrap_or(gap2);
+                    let excess = (gap2 - own_variance).max(0.0);
                     (
                         &mut self.outage_gap_ms_rad2,
-                        AUTOPILOT_TILT_DEGRADE_S,
+                        OUTAGE_GAP_MEMORY_S,
                         start,
+                        excess,
                     )
                 };
                 if gap2.is_finite() {
@@ -209,14 +229,6 @@ impl Inertial {
                     *ms += w * (gap2 - *ms);
                 }
             }
-            let speed = self
-                .speed
-                .map_or(UNAIDED_SPEED_M_S, |s| s.1.max(UNAIDED_SPEED_M_S));
-            let turning = if aid.is_some() {
-                0.0
-            } else {
-                (rate * speed / tilt::GRAVITY_M_S2).atan().powi(2)
-            };
             self.tilt_history.push_back((t_s, t, turning));
             while self
                 .tilt_history
@@ -287,7 +299,7 @@ impl Inertial {
     /// with GPS, and never more than it can drift in the time since GPS was
     /// lost (degrees over the first minute).
     pub fn autopilot_tilt_sigma_rad(&self, t_s: f64) -> f64 {
-        let Some(t0) = self.lost_since_s else {
+        let Some(t0) = self.lost_since_s.filter(|_| !self.autopilot_aided) else {
             return AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD;
         };
         let degraded = ((t_s - t0) / AUTOPILOT_TILT_DEGRADE_S).clamp(0.0, 1.0);
@@ -461,7 +473,7 @@ mod tests {
         }
         let with_gps = i.tilt_choice(12.0, (0.0, 0.0)).unwrap();
         assert_eq!(with_gps.source, tilt::TiltSource::Autopilot);
-        i.set_gps_healthy(12.0, false);
+        i.set_gps_healthy(12.0, false, false);
         // Without GPS the autopilot's roll walks 4° away while the vehicle sits level.
         let drift = |t: f64| (4.0 * ((t - 12.0) / 60.0).min(1.0)).to_radians();
         for k in 300..2000 {
@@ -481,11 +493,76 @@ mod tests {
         for k in 0..300 {
             i.on_imu(f64::from(k) * 0.04, &imu_at_rest(), Some((0.0, 0.0)));
         }
-        i.set_gps_healthy(12.0, false);
+        i.set_gps_healthy(12.0, false, false);
         for k in 300..2000 {
             i.on_imu(f64::from(k) * 0.04, &imu_at_rest(), Some((0.0, 0.0)));
         }
         assert!(i.autopilot_tilt_sigma_rad(80.0) < 0.5_f64.to_radians());
+    }
+
+    #[test]
+    fn given_an_outage_forced_on_a_recording_when_the_tilts_part_then_the_autopilots_stays_trusted()
+    {
+        let mut i = Inertial::new(None, 0.0);
+        for k in 0..300 {
+            i.on_imu(f64::from(k) * 0.04, &imu_at_rest(), Some((0.0, 0.0)));
+        }
+        // The recording's autopilot still had GPS: a gap is ours to explain.
+        i.set_gps_healthy(12.0, false, true);
+        for k in 300..2000 {
+            i.on_imu(
+                f64::from(k) * 0.04,
+                &imu_at_rest(),
+                Some((3f64.to_radians(), 0.0)),
+            );
+        }
+        assert_eq!(
+            i.autopilot_tilt_sigma_rad(80.0),
+            AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD
+        );
+    }
+
+    #[test]
+    fn given_a_rover_turning_without_gps_when_its_tilt_filter_knows_the_speed_then_ours_is_chosen_over_a_drifting_autopilot(
+    ) {
+        let mut i = Inertial::new(None, 0.0);
+        i.set_vehicle(VehicleKind::Ground);
+        // Turning on the spot: a yaw rate an assumed 5 m/s would make a
+        // 3° centripetal tilt error of, but the filter's speed is near 0.
+        let turning = ImuSample {
+            gyro_rad_s: [0.0, 0.0, 0.1],
+            ..imu_at_rest()
+        };
+        let standing = GpsReport {
+            boot_s: None,
+            fix_type: 3,
+            satellites: Some(12),
+            hdop: Some(0.8),
+            h_acc_m: None,
+            vel_acc_m_s: Some(0.2),
+            speed_m_s: Some(0.0),
+            course_rad: None,
+            lat_deg: 48.0,
+            lon_deg: 11.0,
+            alt_m: 500.0,
+        };
+        for k in 0..300 {
+            let t = f64::from(k) * 0.04;
+            i.on_imu(t, &turning, Some((0.0, 0.0)));
+            if k % 5 == 0 {
+                i.on_gps(t, &standing, Some(0.0));
+            }
+        }
+        i.set_gps_healthy(12.0, false, false);
+        let drift = |t: f64| (4.0 * ((t - 12.0) / 60.0).min(1.0)).to_radians();
+        for k in 300..2000 {
+            let t = f64::from(k) * 0.04;
+            i.on_imu(t, &turning, Some((drift(t), 0.0)));
+        }
+        let c = i.tilt_choice(80.0, (drift(80.0), 0.0)).unwrap();
+        assert_eq!(c.source, tilt::TiltSource::Own, "{c:?}");
+        assert!(c.sigma_rad < 1f64.to_radians(), "{c:?}");
+        assert!(c.roll_rad.abs() < 0.5f64.to_radians(), "{c:?}");
     }
 
     #[test]

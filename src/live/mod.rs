@@ -25,7 +25,7 @@ use tokio::task::JoinHandle;
 use tokio::time::Instant;
 
 use crate::config::Config;
-use crate::core::bridge::{Bridge, Event, Observer, Outgoing};
+use crate::core::bridge::{Bridge, Event, NoObserver, Observer, Outgoing};
 use crate::core::check::{self as setup, ParamReader, Vehicle};
 use crate::core::citizen::{self, RateMonitor, SourceSwitch, StreamRequests};
 use crate::core::notices::{Notice, Severity};
@@ -158,14 +158,16 @@ impl LinkState {
 }
 
 /// Keeps the core's GPS and sent events for the link logic.
-#[derive(Default)]
-struct Events {
+struct Events<'a> {
     gps: Vec<GpsState>,
     sent: bool,
+    /// Whoever else watches the core (the closed loop's scorer).
+    outer: &'a mut dyn Observer,
 }
 
-impl Observer for Events {
+impl Observer for Events<'_> {
     fn event(&mut self, e: &Event) {
+        self.outer.event(e);
         match e {
             Event::Gps { state, .. } => self.gps.push(*state),
             Event::Sent { .. } => self.sent = true,
@@ -260,8 +262,24 @@ impl LiveCore {
 
     /// One message from the link, arrived at `recv_us` (UNIX µs), `wall_s` after the start.
     pub fn on_message(&mut self, wall_s: f64, recv_us: u64, header: &MavHeader, msg: &MavMessage) {
+        self.on_message_observed(wall_s, recv_us, header, msg, &mut NoObserver);
+    }
+
+    /// [`Self::on_message`], passing the core's events to `outer` too.
+    pub fn on_message_observed(
+        &mut self,
+        wall_s: f64,
+        recv_us: u64,
+        header: &MavHeader,
+        msg: &MavMessage,
+        outer: &mut dyn Observer,
+    ) {
         self.link.received += 1;
-        let mut ev = Events::default();
+        let mut ev = Events {
+            gps: Vec::new(),
+            sent: false,
+            outer,
+        };
         let known_before = self.bridge.autopilot().is_some();
         if self.link_state == LinkState::Silent && self.from_autopilot(header) {
             // The clock of a silent autopilot may have jumped: the core's

@@ -327,7 +327,7 @@ impl Observer for Evaluator {
                     o.sent += 1;
                 }
             }
-            Event::Truth { t_s, yaw_rad } if self.use_simstate => self.truth(t_s, yaw_rad),
+            Event::Truth { t_s, yaw_rad, .. } if self.use_simstate => self.truth(t_s, yaw_rad),
             Event::Attitude { t_s, yaw_rad } if !self.use_simstate => self.truth(t_s, yaw_rad),
             Event::Gps { state, ready, .. } => {
                 let log_s = self.log_s;

@@ -17,7 +17,9 @@ use serde::Serialize;
 use super::autopilot::VpeCounts;
 use super::{SimError, SimOptions, Simulator};
 use crate::config::Config;
+use crate::core::bridge::{Event, Observer};
 use crate::estimator::angle;
+use crate::estimator::tilt::{TiltChoice, TiltSource};
 use crate::live::LiveCore;
 use crate::replay::report::{ErrorStats, Summary};
 
@@ -114,6 +116,15 @@ pub struct ClosedLoopReport {
     /// The headings the bridge sent (VPE yaw) against the truth at their
     /// `usec` (autopilot boot time), by the time they were sent.
     pub sent_yaw: Windows,
+    /// The model's compensated magnetometer heading, each sample before it
+    /// learned from it, against the truth at the sample's time.
+    pub compensated_yaw: Windows,
+    /// The tilt the field was levelled with: the larger of its roll and
+    /// pitch errors against the truth.
+    pub tilt: Windows,
+    /// Of the magnetometer samples in the outage, the share levelled with
+    /// our own tilt (not the autopilot's).
+    pub own_tilt_share_in_outage: Option<f64>,
     /// Over the whole run, while GPS was healthy.
     pub autopilot_yaw_with_gps: Summary,
     pub arming: Vec<ArmAttempt>,
@@ -185,6 +196,15 @@ impl ClosedLoopReport {
         );
         row(&mut o, "autopilot", &self.autopilot_yaw);
         row(&mut o, "sent", &self.sent_yaw);
+        row(&mut o, "compensated", &self.compensated_yaw);
+        row(&mut o, "tilt", &self.tilt);
+        if let Some(s) = self.own_tilt_share_in_outage {
+            let _ = writeln!(
+                o,
+                "  own tilt used for {:.0} % of the outage's samples",
+                100.0 * s
+            );
+        }
         let arming = match (self.armed_at_s, self.arming.first()) {
             (Some(t), _) => format!(
                 "armed at {t:.1} s after {} refusals",
@@ -259,6 +279,7 @@ pub fn run(
     let (mut next_heartbeat_s, mut next_tick_s) = (0.0, 0.0);
     let mut batch = Vec::new();
     let mut log_s = 0.0;
+    let mut seen = Seen::default();
 
     while stepper.step(&mut batch) {
         let now = stepper.now();
@@ -282,7 +303,8 @@ pub fn run(
                 _ => {}
             }
             if let Some(c) = core.as_mut() {
-                c.on_message(log_s, t_us, &frame.header(), &msg);
+                seen.sim_t_s = now.t_s;
+                c.on_message_observed(log_s, t_us, &frame.header(), &msg, &mut seen);
             }
         }
         if let Some(c) = core.as_mut() {
@@ -331,12 +353,34 @@ pub fn run(
             sent_w.add(outage, at_s, angle::diff(yaw, t));
         }
     }
+    let (mut comp_w, mut tilt_w) = (WindowStats::default(), WindowStats::default());
+    let (mut own, mut in_outage) = (0u32, 0u32);
+    let truth_yaw: Vec<(f64, f64)> = seen.truth.iter().map(|t| (t.0, t.3)).collect();
+    for m in &seen.mags {
+        if let Some(t) = truth_at(&truth_yaw, m.core_t_s) {
+            comp_w.add(outage, m.sim_t_s, angle::diff(m.yaw_rad, t));
+        }
+        let i = seen.truth.partition_point(|t| t.0 <= m.core_t_s);
+        if let Some(&(_, roll, pitch, _)) = seen.truth.get(i.saturating_sub(1)) {
+            let e = angle::diff(m.tilt.roll_rad, roll)
+                .abs()
+                .max(angle::diff(m.tilt.pitch_rad, pitch).abs());
+            tilt_w.add(outage, m.sim_t_s, e);
+        }
+        if outage.is_some_and(|(a, b)| (a..b).contains(&m.sim_t_s)) {
+            in_outage += 1;
+            own += u32::from(m.tilt.source == TiltSource::Own);
+        }
+    }
     let status = stepper.autopilot_status();
     Ok(ClosedLoopReport {
         duration_s: stepper.now().t_s,
         outage,
         autopilot_yaw: auto_w.summary(),
         sent_yaw: sent_w.summary(),
+        compensated_yaw: comp_w.summary(),
+        tilt: tilt_w.summary(),
+        own_tilt_share_in_outage: (in_outage > 0).then(|| f64::from(own) / f64::from(in_outage)),
         autopilot_yaw_with_gps: with_gps.summary(),
         arming,
         armed_at_s,
@@ -350,6 +394,43 @@ pub fn run(
         sent,
         vpe: status.map(|s| s.vpe_counts.into()).unwrap_or_default(),
     })
+}
+
+/// The core's compensated headings and the truth, both on the core's clock.
+#[derive(Default)]
+struct Seen {
+    sim_t_s: f64,
+    mags: Vec<SeenMag>,
+    /// (core s, true roll, pitch, yaw).
+    truth: Vec<(f64, f64, f64, f64)>,
+}
+
+struct SeenMag {
+    sim_t_s: f64,
+    core_t_s: f64,
+    /// Compensated heading.
+    yaw_rad: f64,
+    tilt: TiltChoice,
+}
+
+impl Observer for Seen {
+    fn event(&mut self, e: &Event) {
+        match *e {
+            Event::Mag(m) => self.mags.push(SeenMag {
+                sim_t_s: self.sim_t_s,
+                core_t_s: m.t_s,
+                yaw_rad: m.compensated.heading_rad,
+                tilt: m.tilt,
+            }),
+            Event::Truth {
+                t_s,
+                roll_rad,
+                pitch_rad,
+                yaw_rad,
+            } => self.truth.push((t_s, roll_rad, pitch_rad, yaw_rad)),
+            _ => {}
+        }
+    }
 }
 
 /// The true yaw at `boot_s`, interpolated on the circle between the truth

@@ -21,7 +21,7 @@ pub struct Recorder {
 impl Observer for Recorder {
     fn event(&mut self, e: &Event) {
         match *e {
-            Event::Truth { t_s, yaw_rad } => self.truth.push((t_s, yaw_rad)),
+            Event::Truth { t_s, yaw_rad, .. } => self.truth.push((t_s, yaw_rad)),
             Event::Sent {
                 t_s,
                 yaw_rad,

@@ -27,7 +27,7 @@ struct Seen {
 impl Observer for Seen {
     fn event(&mut self, e: &Event) {
         match *e {
-            Event::Truth { t_s, yaw_rad } => self.truth.push((t_s, yaw_rad)),
+            Event::Truth { t_s, yaw_rad, .. } => self.truth.push((t_s, yaw_rad)),
             Event::Attitude { t_s, yaw_rad } => self.attitude.push((t_s, yaw_rad)),
             Event::Sent { t_s, yaw_rad, .. } => self.sent.push((t_s, yaw_rad, self.healthy)),
             Event::Gps { state, .. } => {
