@@ -382,9 +382,21 @@ impl Inertial {
     }
 
     /// When the field of a fresh sample stamped `stamp_s` was measured: its
-    /// stamp less the delay (none while the delay is not known).
+    /// stamp less the delay (a provisional one once the turns point at it,
+    /// none while it is unknown).
     pub fn mag_time_s(&self, stamp_s: f64) -> f64 {
-        self.delay.sample_time_s(stamp_s, 0.0)
+        stamp_s - self.mag_delay_in_use_s()
+    }
+
+    /// The delay in use, s. A provisional estimate is used on ground
+    /// vehicles only: an aircraft banks with every change of its turn rate,
+    /// and the tilt's heading error then leaks into the lag (27 ± 6 ms found
+    /// on the simulated copter survey, whose field is on time).
+    fn mag_delay_in_use_s(&self) -> f64 {
+        match self.delay.estimate() {
+            DelayEstimate::Provisional { .. } if self.vehicle != VehicleKind::Ground => 0.0,
+            _ => self.delay.delay_s().unwrap_or(0.0),
+        }
     }
 
     /// The levelled heading of a fresh sample at its stamp, for the delay estimate.
@@ -398,7 +410,7 @@ impl Inertial {
 
     /// The delay in use, ms (0 while it is not known and none is configured).
     pub fn mag_delay_ms(&self) -> f64 {
-        self.delay.delay_s().unwrap_or(0.0) * 1e3
+        self.mag_delay_in_use_s() * 1e3
     }
 
     /// The compass's own update rate, Hz.

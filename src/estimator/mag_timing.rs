@@ -192,8 +192,11 @@ pub struct DelayConfig {
     pub memory_s: f64,
     /// At least this many pairs (after forgetting) before an estimate.
     pub min_pairs: f64,
-    /// An estimate less certain than this is "unknown", s.
+    /// An estimate at least this certain is the delay, s.
     pub max_sigma_s: f64,
+    /// One less certain, up to this, is used provisionally (it is far nearer
+    /// the truth than no delay at all); beyond it the delay is unknown, s.
+    pub max_provisional_sigma_s: f64,
     /// Residuals beyond this count linearly (Huber): a disturbed sample or a
     /// missed wrap does not decide the lag.
     pub huber_rad: f64,
@@ -210,6 +213,7 @@ impl Default for DelayConfig {
             memory_s: 300.0,
             min_pairs: 100.0,
             max_sigma_s: 0.01,
+            max_provisional_sigma_s: 0.02,
             huber_rad: 3.0_f64.to_radians(),
         }
     }
@@ -232,6 +236,12 @@ pub enum DelayEstimate {
         delay_s: f64,
     },
     Estimated {
+        delay_s: f64,
+        sigma_s: f64,
+        pairs: f64,
+    },
+    /// The turns point at a lag, not yet as surely as an estimate needs.
+    Provisional {
         delay_s: f64,
         sigma_s: f64,
         pairs: f64,
@@ -483,22 +493,30 @@ impl DelayEstimator {
         let curvature = second / (2.0 * h * h);
         // S(D) ≈ S_min + a (D − D*)²: σ_D² = (mean residual²) / a per pair.
         let sigma_s = ((s_min / self.pairs).max(0.0) / curvature).sqrt();
-        if !(sigma_s <= c.max_sigma_s) {
-            return flat(sigma_s);
-        }
-        DelayEstimate::Estimated {
-            delay_s: vertex.clamp(0.0, c.max_lag_s),
-            sigma_s,
-            pairs: self.pairs,
+        let delay_s = vertex.clamp(0.0, c.max_lag_s);
+        if sigma_s <= c.max_sigma_s {
+            DelayEstimate::Estimated {
+                delay_s,
+                sigma_s,
+                pairs: self.pairs,
+            }
+        } else if sigma_s <= c.max_provisional_sigma_s {
+            DelayEstimate::Provisional {
+                delay_s,
+                sigma_s,
+                pairs: self.pairs,
+            }
+        } else {
+            flat(sigma_s)
         }
     }
 
     /// The delay to use, `None` while unknown.
     pub fn delay_s(&self) -> Option<f64> {
         match self.estimate() {
-            DelayEstimate::Fixed { delay_s } | DelayEstimate::Estimated { delay_s, .. } => {
-                Some(delay_s)
-            }
+            DelayEstimate::Fixed { delay_s }
+            | DelayEstimate::Estimated { delay_s, .. }
+            | DelayEstimate::Provisional { delay_s, .. } => Some(delay_s),
             DelayEstimate::Unknown(_) => None,
         }
     }

@@ -561,6 +561,9 @@ fn describe_delay(d: crate::estimator::mag_timing::DelayEstimate) -> String {
         DelayEstimate::Estimated { sigma_s, .. } => {
             format!("estimated, ±{:.0} ms", sigma_s * 1e3)
         }
+        DelayEstimate::Provisional { sigma_s, .. } => {
+            format!("provisional, ±{:.0} ms", sigma_s * 1e3)
+        }
         DelayEstimate::Unknown(Unknown::NotEnoughTurning { .. }) => {
             "not known: not enough turning yet".into()
         }

@@ -136,6 +136,10 @@ pub struct ClosedLoopReport {
     /// The source set active at the end.
     pub final_source_set: u8,
     pub notices: Vec<Notice>,
+    /// The magnetometer delay the core used at the end, ms, and what it
+    /// knew of it.
+    pub mag_delay_ms: Option<f64>,
+    pub mag_delay: String,
     /// Messages the bridge sent, by name.
     pub sent: BTreeMap<String, u64>,
     /// What the model did with VISION_POSITION_ESTIMATE and ODOMETRY.
@@ -244,6 +248,9 @@ impl ClosedLoopReport {
             v.fused, v.aligned, v.rejected, v.ignored, v.below_quality_min, v.too_soon, v.other
         );
         let _ = writeln!(o, "  STATUSTEXT from the bridge: {}", self.notices.len());
+        if let Some(d) = self.mag_delay_ms {
+            let _ = writeln!(o, "  magnetometer delay {d:.0} ms ({})", self.mag_delay);
+        }
         o
     }
 }
@@ -391,6 +398,11 @@ pub fn run(
         yaw_resets: status.map_or(0, |s| s.yaw_resets),
         final_source_set: status.map_or(1, |s| s.source_set),
         notices,
+        mag_delay_ms: core.as_ref().map(|c| c.bridge.mag_delay_ms()),
+        mag_delay: core
+            .as_ref()
+            .map(|c| format!("{:?}", c.bridge.mag_delay()))
+            .unwrap_or_default(),
         sent,
         vpe: status.map(|s| s.vpe_counts.into()).unwrap_or_default(),
     })

@@ -843,6 +843,39 @@ fn given_other_delays_when_turning_then_each_is_found() {
 }
 
 #[test]
+fn given_gentle_s_curves_when_the_lag_is_pointed_at_but_not_yet_sure_then_it_is_provisional_and_near(
+) {
+    let legs = [
+        (5.0, Leg::Straight),
+        (
+            20.0,
+            Leg::SCurves {
+                amplitude_deg_s: 15.0,
+                period_s: 6.0,
+            },
+        ),
+    ];
+    let r = delay_run(60, &legs, 0.1);
+    eprintln!(
+        "20 s of gentle S-curves: {:?}, true age {:.1} ms",
+        r.estimate,
+        1000.0 * r.true_age_s
+    );
+    let DelayEstimate::Provisional {
+        delay_s, sigma_s, ..
+    } = r.estimate
+    else {
+        panic!("not provisional: {:?}", r.estimate);
+    };
+    assert!((0.01..=0.02).contains(&sigma_s), "{sigma_s}");
+    assert!(
+        (delay_s - r.true_age_s).abs() <= 2.0 * sigma_s,
+        "{delay_s} vs {}",
+        r.true_age_s
+    );
+}
+
+#[test]
 fn given_only_straight_driving_or_a_steady_turn_when_estimating_then_the_delay_is_unknown() {
     let straight = delay_run(50, &[(120.0, Leg::Straight)], 0.1);
     eprintln!("straight: {:?}", straight.estimate);
