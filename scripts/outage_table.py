@@ -92,7 +92,7 @@ def table(rows, default_model):
             cells = []
             for m in MODELS:
                 v = agg[(sc, o, m)]
-                if not v or any(not x.get("sent") for x in v):
+                if not v or any(not x.get("sent") or x.get("sent_rms") is None for x in v):
                     cells.append("-")
                     continue
                 n = sum(x["sent"] for x in v)
@@ -107,7 +107,7 @@ def table(rows, default_model):
                 cov = f"{c1 * 100:.0f} % / {c2 * 100:.0f} %"
             out.append(f"| {sc} | {o.replace('-', '–')} | {len(agg[(sc, o, default_model)])} | "
                        + " | ".join(cells) + f" | {cov} |")
-    out.append("\n(`-`: a run where the model never became ready, or sent nothing)")
+    out.append("\n(`-`: a run where the model never became ready, sent nothing, or sent nothing scored)")
     return "\n".join(out) + "\n"
 
 
