@@ -21,6 +21,7 @@ use crate::estimator::ageing::Ageing;
 use crate::estimator::align::{Attitude, AttitudeHistory, Lookup};
 use crate::estimator::angle;
 use crate::estimator::anomaly::{self, AnomalyDetector, Verdict};
+use crate::estimator::base_choice::BaseChoice;
 use crate::estimator::compensator::{self, CompInput, Compensator, Estimate};
 use crate::estimator::fusion::HeadingFusion;
 use crate::estimator::gps::{GpsFail, GpsHealth, GpsState};
@@ -240,6 +241,8 @@ pub struct Bridge {
     /// The attitude time last given to the following check.
     followed_attitude_t_s: f64,
     base: BaseTrack,
+    /// Whether ATTITUDE or the gyro carries the fused heading while GPS is healthy.
+    base_choice: BaseChoice,
     /// Tilt, gyro yaw, compass-free yaws and the magnetometer's timing.
     inertial: Inertial,
     /// ATTITUDE checked against the compass-free yaws: what is trained on.
@@ -302,6 +305,7 @@ impl Bridge {
             sent_in_outage: false,
             followed_attitude_t_s: f64::NEG_INFINITY,
             base: BaseTrack::default(),
+            base_choice: BaseChoice::default(),
             inertial: Inertial::new(
                 cfg.input.mag_delay_ms.map(|ms| ms * 1e-3),
                 cfg.training.gps_velocity_delay_ms * 1e-3,
@@ -581,12 +585,40 @@ impl Bridge {
         let Some(att) = self.latest_attitude else {
             return;
         };
+        self.base_choice.reset();
         let (t_att, inertial) = (self.latest_attitude_t_s, &self.inertial);
         if healthy {
             self.base
                 .to_attitude(t_att, att.yaw_rad, |a, t| inertial.carry(a, t));
         } else if self.cfg.output.carry == crate::config::Carry::Gyro {
             self.base.to_gyro(t_att, att.yaw_rad);
+        }
+    }
+
+    /// While GPS is healthy, hands the fused heading's track to the gyro
+    /// when ATTITUDE's yaw changes are the worse (it keeps the compass's
+    /// error), and back when they are not; each hand-over is continuous.
+    fn choose_base(&mut self, t_s: f64, compensated_rad: f64, attitude_yaw_rad: f64) {
+        let inertial = &self.inertial;
+        self.base_choice
+            .observe(t_s, compensated_rad, attitude_yaw_rad, |a, b| {
+                inertial.gyro_increment(a, b)
+            });
+        match (self.base_choice.gyro_preferred(), self.base.on_gyro()) {
+            (true, false) => {
+                tracing::info!(
+                    t_s,
+                    scores_deg = ?self.base_choice.scores_deg(),
+                    "the gyro carries the heading: ATTITUDE's yaw turns with the compass"
+                );
+                self.base.to_gyro(t_s, attitude_yaw_rad);
+            }
+            (false, true) => {
+                tracing::info!(t_s, "ATTITUDE carries the heading again");
+                self.base
+                    .to_attitude(t_s, attitude_yaw_rad, |a, t| inertial.carry(a, t));
+            }
+            _ => {}
         }
     }
 
@@ -880,6 +912,11 @@ impl Bridge {
         // A stopped sample's heading is not believed: the fusion keeps what
         // it had, and nothing is sent until the field is normal again.
         if !self.anomaly_stop {
+            // Scored and switched only on samples the training gate let
+            // through: a glitching ATTITUDE is neither judged nor anchored on.
+            if trained {
+                self.choose_base(p.t_s, compensated.heading_rad, att.yaw_rad);
+            }
             let inertial = &self.inertial;
             let base = self
                 .base

@@ -442,6 +442,11 @@ impl Inertial {
             .map(|y| YawAt { t_s, ..y })
     }
 
+    /// The gyro's yaw change from `t0_s` to `t1_s`, within its history.
+    pub fn gyro_increment(&self, t0_s: f64, t1_s: f64) -> Option<f64> {
+        self.gyro.increment(t0_s, t1_s).map(|i| i.yaw_rad)
+    }
+
     /// The compass-free yaws carried to `t_s`.
     pub fn compass_free_at(&self, t_s: f64) -> CompassFree {
         let at = |y: YawAt| {

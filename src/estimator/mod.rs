@@ -7,6 +7,7 @@ pub mod ageing;
 pub mod align;
 pub mod angle;
 pub mod anomaly;
+pub mod base_choice;
 pub mod compensator;
 pub mod config_check;
 pub mod course_yaw;

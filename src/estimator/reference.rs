@@ -75,8 +75,9 @@ impl TrainingConfig {
 
 /// Heading sectors ATTITUDE's error is learned in.
 const SECTORS: usize = 12;
-/// A compass-free yaw checks ATTITUDE only when at least this certain.
-const CONFIDENT_SIGMA_RAD: f64 = 3.0 * std::f64::consts::PI / 180.0;
+/// A compass-free yaw checks ATTITUDE only when at least this certain: a
+/// less certain one's own error would swamp a degree of ATTITUDE's.
+const CONFIDENT_SIGMA_RAD: f64 = 6.0 * std::f64::consts::PI / 180.0;
 /// Comparisons a sector's mean remembers (about).
 const SECTOR_MEMORY: f64 = 100.0;
 /// A single comparison counts at most this far (a glitch does not make a
@@ -200,7 +201,10 @@ impl TrainingReference {
                 .sum::<f64>()
                 / w;
         let gap = angle::diff(attitude_yaw_rad, mean);
-        let excess = (gap * gap - 1.0 / w).clamp(0.0, MAX_EXCESS_RAD2);
+        // Unclamped below (down to minus the compass-free variance): a mean
+        // of clamped excesses would find ATTITUDE off wherever the
+        // compass-free yaw is noisy.
+        let excess = (gap * gap - 1.0 / w).clamp(-1.0 / w, MAX_EXCESS_RAD2);
         let s = &mut self.sectors[angle::sector(attitude_yaw_rad, SECTORS)];
         s.n = (s.n + 1.0).min(SECTOR_MEMORY);
         s.excess_rad2 += (excess - s.excess_rad2) / s.n;

@@ -223,7 +223,6 @@ fn compass_error_at_attitudes(recs: &[Record]) -> Vec<f64> {
 }
 
 #[test]
-#[ignore = "per-sample heading 0.91° RMS, but the fused one sent 2.59°: its base is ATTITUDE while GPS is healthy"]
 fn given_attitude_carrying_the_compass_error_on_a_gentle_course_when_trained_then_our_heading_is_not_the_compass(
 ) {
     let recs = simulated(Scenario::CarLoop, 600.0, Vec::new());
