@@ -11,9 +11,9 @@ pub mod check;
 pub mod signing;
 pub mod store;
 
-mod core;
 mod link;
 mod saver;
+mod session;
 
 use std::future::Future;
 use std::sync::Arc;
@@ -31,9 +31,9 @@ use saver::{Saver, Throttle};
 use signing::{LinkSigning, SigningError};
 use store::StateStore;
 
-pub use self::core::{LinkState, LiveCore, Status};
 pub(crate) use link::{connect, Conn};
 pub use saver::load_bridge;
+pub use session::{LinkState, LiveCore, Status};
 
 /// What `run` could not start with.
 #[derive(Debug, thiserror::Error)]
