@@ -66,7 +66,7 @@ impl Bridge {
     }
 
     /// A position reported by `source`: used unless it jumped (see
-    /// [`PositionGuard`]), which is counted and stops training for a while.
+    /// [`PositionGuard`](crate::estimator::reference_guard::PositionGuard)), which is counted and stops training for a while.
     pub(super) fn on_position(
         &mut self,
         source: PositionSource,
