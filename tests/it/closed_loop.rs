@@ -109,7 +109,7 @@ fn given_the_same_options_when_the_closed_loop_runs_twice_then_the_reports_are_i
 /// The in-project acceptance of the work on how ArduPilot consumes our
 /// heading.
 #[test]
-#[ignore = "the autopilot's outage yaw is 1.98° RMS (seed 1) and 2.62° (seed 2); sent 1.43° and 2.24°, its tilt error 0.7–0.9° the largest part left; arming at 30 s and the STATUSTEXTs hold"]
+#[ignore = "the autopilot's outage yaw is 1.99° RMS (seed 1) and 2.53° (seed 2); sent 1.46° and 2.11°, its tilt error 0.8–1.1° the largest part left; arming at 30 s and the STATUSTEXTs hold"]
 fn given_the_rover_course_when_the_core_closes_the_loop_then_the_autopilot_yaw_is_within_1_deg_rms_through_the_outage(
 ) {
     for seed in [1, 2] {
