@@ -87,7 +87,7 @@ impl BaseChoice {
         if !(t_s.is_finite() && compensated_rad.is_finite() && attitude_yaw_rad.is_finite()) {
             return;
         }
-        if self.last_t_s.is_some_and(|t0| t_s <= t0) {
+        if self.history.back().is_some_and(|&(t0, _, _)| t_s <= t0) {
             return;
         }
         let w = self.config.window_s;
@@ -197,6 +197,9 @@ mod tests {
         c.observe(1.0, f64::INFINITY, 0.0, |_, _| Some(0.0));
         c.observe(1.0, 0.0, 0.0, |_, _| None);
         c.observe(0.5, 0.0, 0.0, |_, _| Some(f64::NAN));
+        // Time running backwards is not a sample.
+        c.observe(0.2, 0.0, 0.0, |_, _| Some(0.0));
+        assert_eq!(c.history.len(), 1);
         assert!(!c.gyro_preferred());
         assert!(c.scores_deg().is_none());
     }
