@@ -18,7 +18,7 @@
 //!     does to the heading; ours or the autopilot's.
 //!   - [`estimator::gyro_yaw`]: yaw carried by the gyro alone, its bias and scale learned.
 //!   - [`estimator::gsf_yaw`]: compass-free yaw from GPS velocity and the IMU (EKF-GSF).
-//!   - [`estimator::course_yaw`]: GPS course over ground as yaw while a rover drives straight.
+//!   - [`estimator::course_yaw`]: a rover's yaw from its GPS track, turns included (lever arm and lag learned).
 //!   - [`estimator::fusion`]: compensated headings fused with the short-term yaw change.
 //!   - [`estimator::reference_guard`]: the training reference held through yaw and GPS
 //!     position jumps.

@@ -165,8 +165,26 @@ pub struct GyroYaw {
     integrated_rad: f64,
     last_reference_s: Option<f64>,
     rejections_in_a_row: u32,
+    /// How many times the configured bias walk the references show: a bias
+    /// that moves faster than the configuration says (a gyro warming up,
+    /// SITL's drifting one) makes the innovations too large for their
+    /// variance, and the walk grows until they fit.
+    walk_scale: f64,
+    /// Running mean of the normalised squared innovations.
+    nis_mean: f64,
     counters: GyroYawCounters,
 }
+
+/// The bias walk grows at most to this many times the configured one.
+const MAX_WALK_SCALE: f64 = 50.0;
+/// References the mean of the normalised innovations remembers (about).
+const NIS_MEMORY: f64 = 50.0;
+/// Above this mean the walk grows by `WALK_GROWTH` per reference; below
+/// `NIS_LOW` it shrinks by `WALK_SHRINK` (a mean of 1 is a filter that fits).
+const NIS_HIGH: f64 = 2.0;
+const NIS_LOW: f64 = 1.2;
+const WALK_GROWTH: f64 = 1.05;
+const WALK_SHRINK: f64 = 1.02;
 
 impl Default for GyroYaw {
     fn default() -> Self {
@@ -184,6 +202,8 @@ impl GyroYaw {
             marks: VecDeque::new(),
             x: [0.0; 3],
             p,
+            walk_scale: 1.0,
+            nis_mean: 1.0,
             yaw_known: false,
             integrated_rad: 0.0,
             last_reference_s: None,
@@ -326,6 +346,20 @@ impl GyroYaw {
         GyroStep::Integrated
     }
 
+    /// The bias walk in use, rad/s/√s.
+    pub fn bias_walk(&self) -> f64 {
+        self.config.bias_walk_rad_s_sqrt_s * self.walk_scale
+    }
+
+    fn adapt_walk(&mut self, nis: f64) {
+        self.nis_mean += (nis - self.nis_mean) / NIS_MEMORY;
+        if self.nis_mean > NIS_HIGH {
+            self.walk_scale = (self.walk_scale * WALK_GROWTH).min(MAX_WALK_SCALE);
+        } else if self.nis_mean < NIS_LOW {
+            self.walk_scale = (self.walk_scale / WALK_SHRINK).max(1.0);
+        }
+    }
+
     /// x ← F x, P ← F P Fᵀ + Q with ψ += dg − b dc − s dg, F = [[1, −dc, −dg], [0, 1, 0], [0, 0, 1]].
     fn predict(&mut self, dt: f64, dg: f64, dc: f64, dv: f64) {
         let [yaw, b, s] = self.x;
@@ -334,7 +368,7 @@ impl GyroYaw {
         let f = [[1.0, -dc, -dg], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
         let mut p = mul_abt(&mul(&f, &self.p), &f);
         p[0][0] += dv;
-        p[1][1] += self.config.bias_walk_rad_s_sqrt_s.powi(2) * dt;
+        p[1][1] += self.bias_walk().powi(2) * dt;
         p[2][2] += self.config.scale_walk_per_sqrt_s.powi(2) * dt;
         self.p = p;
         self.tidy();
@@ -412,6 +446,7 @@ impl GyroYaw {
             return ReferenceStep::Invalid;
         }
         self.last_reference_s = Some(t_s);
+        self.adapt_walk((nu * nu / sv).min(self.config.gate_chi2));
         if !(nu * nu / sv <= self.config.gate_chi2) {
             self.counters.rejected += 1;
             self.rejections_in_a_row += 1;
@@ -459,7 +494,7 @@ impl GyroYaw {
         let from_estimates = j[0] * (pbs[0][0] * j[0] + pbs[0][1] * j[1])
             + j[1] * (pbs[1][0] * j[0] + pbs[1][1] * j[1]);
         let span = (t1_s - t0_s).abs();
-        let walk = self.config.bias_walk_rad_s_sqrt_s.powi(2) * span.powi(3) / 3.0;
+        let walk = self.bias_walk().powi(2) * span.powi(3) / 3.0;
         Some(YawIncrement {
             yaw_rad: yaw,
             variance_rad2: dv + from_estimates.max(0.0) + walk,

@@ -27,8 +27,9 @@ use crate::estimator::tilt::{
 const TILT_HISTORY_S: f64 = 2.0;
 /// A GPS speed older than this is no aid to the tilt.
 const MAX_AID_AGE_S: f64 = 1.0;
-/// A course yaw older than this is not offered for a magnetometer sample.
-const MAX_COURSE_AGE_S: f64 = 0.5;
+/// A course yaw older than this is not offered for a magnetometer sample
+/// (longer than a 1 Hz receiver's period; the gyro carries it meanwhile).
+const MAX_COURSE_AGE_S: f64 = 1.5;
 /// Without a velocity source the autopilot's roll and pitch drift apart from
 /// the truth over about this long (3–4.4° after one to two minutes measured).
 const AUTOPILOT_TILT_DEGRADE_S: f64 = 60.0;
@@ -287,12 +288,14 @@ impl Inertial {
                     course_rad: course,
                     speed_accuracy_m_s: r.vel_acc_m_s,
                 };
+                // A refused course leaves the gyro's carry of the yaw.
+                let _ = self.course.update(t_s, sample, reference);
                 self.course_yaw = self
                     .course
-                    .update(t_s, sample, reference)
-                    .ok()
-                    .map(|e| YawAt {
-                        t_s,
+                    .yaw()
+                    .zip(self.course.yaw_time_s())
+                    .map(|(e, t)| YawAt {
+                        t_s: t,
                         yaw_rad: e.yaw_rad,
                         variance_rad2: e.variance_rad2,
                     });

@@ -13,11 +13,13 @@
 //! be off there: the mean of `(ψ_att − ψ_cf)² − σ²_cf` over the recent
 //! comparisons in that sector. Where that has raised it, the reference is
 //! the inverse-variance mean of ATTITUDE and every compass-free yaw at hand,
-//! with its variance; elsewhere ATTITUDE alone at its prior. EKF3's yaw and
-//! the GSF's both come from the same GPS velocity where the compass is not
-//! in error: averaging them there adds the GSF's own errors (its timing, its
-//! linearisation) and no information. A sample whose reference σ is above
-//! `max_reference_sigma_deg` is not trained on.
+//! with its variance; elsewhere ATTITUDE at its prior with the rover's track
+//! yaw only. EKF3's yaw and the GSF's both come from the same GPS velocity
+//! where the compass is not in error: averaging them there adds the GSF's own
+//! errors (its timing, its linearisation) and no information. The track yaw
+//! also knows that the wheels do not slip sideways, which EKF3 does not use.
+//! A sample whose reference σ is above `max_reference_sigma_deg` is not
+//! trained on.
 
 use serde::{Deserialize, Serialize};
 
@@ -163,7 +165,9 @@ impl TrainingReference {
         // ATTITUDE shown off in this sector (its variance above the prior by
         // more than a tenth): the compass-free yaws take their share.
         let shown_off = att_var > 1.1 * self.prior_rad2();
-        for &(yaw, var, gsf) in others.iter().filter(|_| shown_off) {
+        // A rover's track is information EKF3 does not use (that the wheels
+        // do not slip sideways): it always takes its share.
+        for &(yaw, var, gsf) in others.iter().filter(|o| shown_off || !o.2) {
             let w = 1.0 / var;
             weight += w;
             shift += w * angle::diff(yaw, attitude_yaw_rad);

@@ -109,7 +109,7 @@ fn given_the_same_options_when_the_closed_loop_runs_twice_then_the_reports_are_i
 /// The in-project acceptance of the work on how ArduPilot consumes our
 /// heading.
 #[test]
-#[ignore = "the autopilot's outage yaw is 1.99° RMS (seed 1) and 2.53° (seed 2); sent 1.46° and 2.11°, its tilt error 0.8–1.1° the largest part left; arming at 30 s and the STATUSTEXTs hold"]
+#[ignore = "the autopilot's outage yaw is 1.95° RMS (seed 1) and 1.88° (seed 2); sent 1.46° and 1.38°, compensated 1.46° and 1.83° against 0.41° and 0.49° with GPS, its tilt error 0.84° and 1.07°; arming at 30 s and the STATUSTEXTs hold"]
 fn given_the_rover_course_when_the_core_closes_the_loop_then_the_autopilot_yaw_is_within_1_deg_rms_through_the_outage(
 ) {
     for seed in [1, 2] {
@@ -191,4 +191,52 @@ fn given_gps_when_driving_gently_then_the_autopilots_yaw_keeps_the_compass_error
     );
     assert!(gentle.rms_deg() >= 5.0, "{:?}", gentle.summary());
     assert!(hard.rms_deg() <= 2.0, "{:?}", hard.summary());
+}
+
+/// The gentle course (slow S-curves and steady turns ≤ 17°/s) with ArduPilot's
+/// defaults otherwise: EKF3's yaw with GPS keeps most of the compass's error.
+fn gentle(seed: u64) -> ClosedLoopReport {
+    let mut o = rover_course(seed);
+    o.scenario = Scenario::RoverGentle;
+    let r = closed_loop::run(
+        &o,
+        Some(&with_source_switch()),
+        &ClosedLoopOptions::default(),
+    )
+    .unwrap();
+    println!("seed {seed}, gentle course, magbridge:\n{}", r.human());
+    r
+}
+
+#[test]
+fn given_the_gentle_course_when_gps_is_healthy_then_our_compensated_heading_is_within_1_5_deg_while_the_autopilots_is_5_deg_off(
+) {
+    for seed in [1, 2] {
+        let r = gentle(seed);
+        let autopilot = rms(&r.autopilot_yaw.with_gps_last_5_min);
+        let compensated = rms(&r.compensated_yaw.with_gps_last_5_min);
+        let sent = rms(&r.sent_yaw.with_gps_last_5_min);
+        assert!(autopilot > 5.0, "{autopilot}");
+        assert!(compensated <= 1.5, "{compensated}");
+        assert!(sent < autopilot / 3.0, "{sent} vs {autopilot}");
+        // Through the outage: today's figures are 1.68° and 1.89° RMS sent,
+        // 2.07° and 2.26° for the autopilot's yaw.
+        assert!(rms(&r.sent_yaw.outage) < 2.5, "{:?}", r.sent_yaw);
+        assert!(rms(&r.autopilot_yaw.outage) < 3.0, "{:?}", r.autopilot_yaw);
+    }
+}
+
+#[test]
+#[ignore = "sent with GPS 1.43° RMS (seed 1) and 1.54° (seed 2), compensated 1.04° both; through the outage sent 1.68° and 1.89°, compensated 1.84° and 2.41°"]
+fn given_the_gentle_course_when_gps_is_healthy_then_lost_then_the_sent_heading_stays_within_1_5_deg(
+) {
+    for seed in [1, 2] {
+        let r = gentle(seed);
+        assert!(
+            rms(&r.sent_yaw.with_gps_last_5_min) <= 1.5,
+            "{:?}",
+            r.sent_yaw
+        );
+        assert!(rms(&r.sent_yaw.outage) <= 1.5, "{:?}", r.sent_yaw);
+    }
 }

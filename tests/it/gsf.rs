@@ -576,7 +576,8 @@ fn run(spec: &Run, gsf: &mut GsfYaw, on_gps: &mut dyn FnMut(f64, &GsfYaw, &Truth
             // The reference only gates reversing: ATTITUDE with a compass error is enough.
             let reference = truth.yaw_rad + attitude_bias_yaw;
             report.course_gps_samples += 1;
-            if let Ok(c) = course_yaw.update(t, sample, reference) {
+            let used = course_yaw.update(t, sample, reference).is_ok();
+            if let Some(c) = course_yaw.yaw().filter(|_| used && t >= spec.score_from_s) {
                 let err = diff(c.yaw_rad, truth.yaw_rad).abs();
                 report.course_accepted += 1;
                 report.course_within_2_sigma += usize::from(err <= 2.0 * c.sigma_rad());
@@ -885,26 +886,45 @@ fn given_nan_inputs_dt_spikes_gaps_and_gps_glitches_when_driving_then_nothing_pa
 // GPS course as yaw.
 
 #[test]
-fn given_gentle_ground_driving_when_going_straight_then_course_yaw_is_offered_and_honest() {
-    let (r, _) = run_plain(&spec(gentle_ground(), 600.0, 71));
+fn given_gentle_ground_driving_when_past_the_first_minute_then_the_track_yaw_is_sharp_and_honest() {
+    let mut s = spec(gentle_ground(), 600.0, 71);
+    s.score_from_s = 60.0;
+    let (r, _) = run_plain(&s);
     println!(
-        "course yaw, gentle: {} of {} accepted",
-        r.course_accepted, r.course_gps_samples
+        "track yaw, gentle: {} of {} courses used, {:.2}° RMS, {:.0} % within 2σ",
+        r.course_accepted,
+        r.course_gps_samples,
+        r.course_rms_deg(),
+        100.0 * r.course_coverage()
     );
-    assert!(r.course_accepted > 400, "{}", r.course_accepted);
+    assert!(
+        r.course_accepted > r.course_gps_samples * 8 / 10 * 9 / 10,
+        "{}",
+        r.course_accepted
+    );
     assert!(r.course_coverage() >= 0.95, "{}", r.course_coverage());
-    assert!(r.course_rms_deg() < 1.5, "{}", r.course_rms_deg());
+    assert!(r.course_rms_deg() < 0.6, "{}", r.course_rms_deg());
 }
 
 #[test]
-fn given_hard_driving_when_turning_most_of_the_time_then_course_yaw_is_rarely_offered_and_honest() {
-    let (r, _) = run_plain(&spec(hard_ground(), 600.0, 72));
+fn given_hard_driving_when_turning_most_of_the_time_then_the_track_yaw_holds_too() {
+    let mut s = spec(hard_ground(), 600.0, 72);
+    s.score_from_s = 60.0;
+    let (r, _) = run_plain(&s);
     println!(
-        "course yaw, hard: {} of {} accepted",
-        r.course_accepted, r.course_gps_samples
+        "track yaw, hard: {} of {} courses used, {:.2}° RMS, {:.0} % within 2σ",
+        r.course_accepted,
+        r.course_gps_samples,
+        r.course_rms_deg(),
+        100.0 * r.course_coverage()
     );
-    assert!(r.course_accepted < r.course_gps_samples / 4);
+    assert!(
+        r.course_accepted > r.course_gps_samples * 8 / 10 * 9 / 10,
+        "{}",
+        r.course_accepted
+    );
     assert!(r.course_coverage() >= 0.95, "{}", r.course_coverage());
+    assert!(r.course_rms_deg() < 0.7, "{}", r.course_rms_deg());
 }
 
 #[test]

@@ -57,10 +57,12 @@ impl Bridge {
         };
         self.base_choice.reset();
         let (t_att, inertial) = (self.latest_attitude_t_s, &self.inertial);
-        if healthy {
+        // Without GPS the configured carry holds: a gyro chosen while GPS
+        // checked its bias has no check left.
+        if healthy || self.cfg.output.carry == crate::config::Carry::Attitude {
             self.base
                 .to_attitude(t_att, att.yaw_rad, |a, t| inertial.carry(a, t));
-        } else if self.cfg.output.carry == crate::config::Carry::Gyro {
+        } else {
             self.base.to_gyro(t_att, att.yaw_rad);
         }
     }
