@@ -883,15 +883,17 @@ fn given_nan_inputs_dt_spikes_gaps_and_gps_glitches_when_driving_then_nothing_pa
 }
 
 // ---------------------------------------------------------------------------------------
-// GPS course as yaw.
+// The yaw of a rover's GPS track.
 
-#[test]
-fn given_gentle_ground_driving_when_past_the_first_minute_then_the_track_yaw_is_sharp_and_honest() {
-    let mut s = spec(gentle_ground(), 600.0, 71);
+/// The track yaw scored after its first minute; asserts that it used most
+/// courses (all but the first minute's and the stops) and that its σ covers
+/// its error, and returns its RMS error, degrees.
+fn track_yaw_rms_deg(course: Course, seed: u64, name: &str) -> f64 {
+    let mut s = spec(course, 600.0, seed);
     s.score_from_s = 60.0;
     let (r, _) = run_plain(&s);
     println!(
-        "track yaw, gentle: {} of {} courses used, {:.2}° RMS, {:.0} % within 2σ",
+        "track yaw, {name}: {} of {} courses used, {:.2}° RMS, {:.0} % within 2σ",
         r.course_accepted,
         r.course_gps_samples,
         r.course_rms_deg(),
@@ -903,28 +905,19 @@ fn given_gentle_ground_driving_when_past_the_first_minute_then_the_track_yaw_is_
         r.course_accepted
     );
     assert!(r.course_coverage() >= 0.95, "{}", r.course_coverage());
-    assert!(r.course_rms_deg() < 0.6, "{}", r.course_rms_deg());
+    r.course_rms_deg()
+}
+
+#[test]
+fn given_gentle_ground_driving_when_past_the_first_minute_then_the_track_yaw_is_sharp_and_honest() {
+    let rms = track_yaw_rms_deg(gentle_ground(), 71, "gentle");
+    assert!(rms < 0.6, "{rms}");
 }
 
 #[test]
 fn given_hard_driving_when_turning_most_of_the_time_then_the_track_yaw_holds_too() {
-    let mut s = spec(hard_ground(), 600.0, 72);
-    s.score_from_s = 60.0;
-    let (r, _) = run_plain(&s);
-    println!(
-        "track yaw, hard: {} of {} courses used, {:.2}° RMS, {:.0} % within 2σ",
-        r.course_accepted,
-        r.course_gps_samples,
-        r.course_rms_deg(),
-        100.0 * r.course_coverage()
-    );
-    assert!(
-        r.course_accepted > r.course_gps_samples * 8 / 10 * 9 / 10,
-        "{}",
-        r.course_accepted
-    );
-    assert!(r.course_coverage() >= 0.95, "{}", r.course_coverage());
-    assert!(r.course_rms_deg() < 0.7, "{}", r.course_rms_deg());
+    let rms = track_yaw_rms_deg(hard_ground(), 72, "hard");
+    assert!(rms < 0.7, "{rms}");
 }
 
 #[test]
