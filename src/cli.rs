@@ -88,7 +88,7 @@ pub enum Command {
         anomalies: Vec<sim::Anomaly>,
         /// What makes ATTITUDE: `simple` (truth plus small errors) or `ekf3`
         /// (a model of ArduPilot's EKF3: compass error by manoeuvre, roll and
-        /// pitch drift without GPS, a wandering gyro bias).
+        /// pitch drift without GPS, SITL's drifting gyro).
         #[arg(long, default_value = "simple")]
         autopilot: sim::AutopilotKind,
         /// Compass sample rate, Hz (ArduPilot: 10); absent: a fresh field in every RAW_IMU.
@@ -98,6 +98,10 @@ pub enum Command {
         /// ArduPilot SITL: about 100).
         #[arg(long, default_value_t = 0.0)]
         mag_delay_ms: f64,
+        /// With `--autopilot ekf3`: a random walk of the gyro bias, rad/s/√s
+        /// (e.g. 4.5e-4), instead of SITL's drift.
+        #[arg(long, value_name = "RAD_S_SQRT_S")]
+        gyro_walk: Option<f64>,
         #[arg(long)]
         out: PathBuf,
     },
@@ -410,6 +414,7 @@ fn run_other(cli: Cli) -> anyhow::Result<()> {
             autopilot,
             mag_rate_hz,
             mag_delay_ms,
+            gyro_walk,
             out,
         } => {
             let opts = SimOptions {
@@ -422,6 +427,9 @@ fn run_other(cli: Cli) -> anyhow::Result<()> {
                 ekf3: None,
                 mag_rate_hz,
                 mag_delay_ms,
+                gyro: gyro_walk.map_or(sim::GyroError::Sitl, |rad_s_sqrt_s| sim::GyroError::Walk {
+                    rad_s_sqrt_s,
+                }),
             };
             let s = simulate(&opts, &out)?;
             println!("{}: {}", out.display(), serde_json::to_string(&s)?);

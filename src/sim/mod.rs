@@ -88,6 +88,20 @@ pub struct SimOptions {
     /// How much older the field in RAW_IMU is than its `time_usec`, ms
     /// (with `mag_rate_hz` only).
     pub mag_delay_ms: f64,
+    /// The gyro's error with [`AutopilotKind::Ekf3`] (in RAW_IMU and in the
+    /// model's own propagation).
+    pub gyro: GyroError,
+}
+
+/// How the simulated gyro errs.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum GyroError {
+    /// ArduPilot SITL's own gyro: [`autopilot::SitlDrift::DEFAULT`].
+    #[default]
+    Sitl,
+    /// A random walk of the bias on each axis, rad/s/√s: a far harsher gyro
+    /// than SITL's or a real one (e.g. [`autopilot::GyroBias::SITL_WALK_RAD_S_SQRT_S`]).
+    Walk { rad_s_sqrt_s: f64 },
 }
 
 /// ArduPilot's compass rate and the lag measured in SITL's RAW_IMU.
@@ -106,6 +120,7 @@ impl Default for SimOptions {
             ekf3: None,
             mag_rate_hz: None,
             mag_delay_ms: 0.0,
+            gyro: GyroError::Sitl,
         }
     }
 }
@@ -300,6 +315,8 @@ pub enum SimError {
     InvalidMagRate(f64),
     #[error("mag_delay_ms = {0}: must be between 0 and {MAX_MAG_DELAY_MS} ms")]
     InvalidMagDelay(f64),
+    #[error("gyro_walk = {0}: must be a finite rad/s/√s between 0 and 0.01")]
+    InvalidGyroWalk(f64),
     #[error("anomalies[{index}] = {start}:{end}:{strength_mgauss}: {reason}")]
     InvalidAnomaly {
         index: usize,
@@ -381,6 +398,11 @@ fn validate(opts: &SimOptions) -> Result<f64, SimError> {
     }
     if !(0.0..=MAX_MAG_DELAY_MS).contains(&opts.mag_delay_ms) {
         return Err(SimError::InvalidMagDelay(opts.mag_delay_ms));
+    }
+    if let GyroError::Walk { rad_s_sqrt_s } = opts.gyro {
+        if !(0.0..=0.01).contains(&rad_s_sqrt_s) {
+            return Err(SimError::InvalidGyroWalk(rad_s_sqrt_s));
+        }
     }
     for (index, a) in opts.anomalies.iter().enumerate() {
         a.check().map_err(|reason| SimError::InvalidAnomaly {

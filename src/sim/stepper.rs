@@ -13,8 +13,8 @@ use mavlink::{MavHeader, MavlinkVersion};
 use nalgebra::Vector3;
 
 use super::autopilot::{
-    ArmRefusal, Attitude, CommandResult, Ekf3Status, Ekf3Yaw, GyroBias, Odometry, StepInput, Vpe,
-    VpeOutcome,
+    ArmRefusal, Attitude, CommandResult, Ekf3Status, Ekf3Yaw, GyroBias, Odometry, SitlDrift,
+    StepInput, Vpe, VpeOutcome,
 };
 use super::kinematics::{self, tilt_compensated_heading, Geodetic};
 use super::magnetometer::{Field, MagModel};
@@ -25,8 +25,8 @@ use super::telemetry::{
 };
 use super::vehicles::{Truth, Vehicle};
 use super::{
-    field, in_windows, start_unix_us, to_array, validate, AutopilotKind, ErrStats, Schedule,
-    SimError, SimOptions, SimSummary,
+    field, in_windows, start_unix_us, to_array, validate, AutopilotKind, ErrStats, GyroError,
+    Schedule, SimError, SimOptions, SimSummary,
 };
 use crate::estimator::angle;
 use crate::estimator::rng::Xoshiro256;
@@ -190,11 +190,12 @@ impl Simulator {
                 let params = opts.ekf3.clone().unwrap_or_else(|| scenario.ekf3_params());
                 Some(ModelledAutopilot {
                     ekf: Ekf3Yaw::new(params, seeds.next_u64()),
-                    gyro_bias: GyroBias::new(
-                        0.0,
-                        GyroBias::SITL_WALK_RAD_S_SQRT_S,
-                        seeds.next_u64(),
-                    ),
+                    gyro_bias: match opts.gyro {
+                        GyroError::Sitl => GyroBias::sitl(SitlDrift::DEFAULT, seeds.next_u64()),
+                        GyroError::Walk { rad_s_sqrt_s } => {
+                            GyroBias::new(0.0, rad_s_sqrt_s, seeds.next_u64())
+                        }
+                    },
                     last_attitude: Attitude {
                         roll_rad: 0.0,
                         pitch_rad: 0.0,

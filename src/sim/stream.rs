@@ -29,7 +29,7 @@ pub(crate) enum Stream {
     Mission = 9,
     /// Battery monitor readings and CPU load.
     Power = 10,
-    /// The EKF3 model's own noise and the gyro bias walk it lives with.
+    /// The EKF3 model's own noise and the gyro error it lives with.
     Autopilot = 11,
 }
 

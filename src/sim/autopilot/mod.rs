@@ -41,7 +41,7 @@ mod params;
 use std::f64::consts::PI;
 
 pub use ekf3::Ekf3Yaw;
-pub use noise::GyroBias;
+pub use noise::{GyroBias, SitlDrift};
 pub use params::{Ekf3Params, Ekf3Tuning, SourceSet, YawSource};
 
 const DEG: f64 = PI / 180.0;
