@@ -105,13 +105,16 @@ pub enum SendPolicy {
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum Carry {
-    /// ATTITUDE's yaw increments, as far as its yaw rate explains them. On
-    /// the EKF3 model's drifting gyro this measures best in the closed loop
-    /// (`cargo test --release --test it closed_loop -- --nocapture`).
-    #[default]
+    /// ATTITUDE's yaw increments, as far as its yaw rate explains them.
+    /// Once the autopilot fuses our heading they carry part of our own error
+    /// back; better only where the gyro's bias wanders faster than our
+    /// heading can check it (tens of degrees an hour).
     Attitude,
     /// The gyro alone (RAW_IMU, its yaw-axis bias learned while GPS was
-    /// healthy): no part of an autopilot that follows our heading comes back.
+    /// healthy and checked by our compensated heading without it): no part
+    /// of an autopilot that follows our heading comes back. Measured in the
+    /// closed loop (`cargo test --release --test it closed_loop -- --nocapture`).
+    #[default]
     Gyro,
 }
 
@@ -162,7 +165,7 @@ impl Default for OutputConfig {
             rate_hz: 10.0,
             send: SendPolicy::Auto,
             covariance: CovarianceEncoding::Auto,
-            carry: Carry::Attitude,
+            carry: Carry::Gyro,
             notices: true,
             component_id: 197,
             fusion_tau_s: 15.0,

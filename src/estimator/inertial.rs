@@ -39,8 +39,9 @@ const AUTOPILOT_TILT_DEGRADE_S: f64 = 60.0;
 /// at a claimed 0.5° seen on the car loop).
 const OWN_TILT_DOUBT: f64 = 4.0;
 /// Memory of the gap between the autopilot's tilt and ours without GPS, s:
-/// its drift changes over tens of seconds.
-const OUTAGE_GAP_MEMORY_S: f64 = 10.0;
+/// EKF3's roll and pitch, unaided, move by a degree and more within seconds
+/// of GPS loss in a turn; a drift must be seen that soon.
+const OUTAGE_GAP_MEMORY_S: f64 = 3.0;
 /// The increment the gyro may be asked for past its last sample (it
 /// extrapolates with the last rate that far).
 const MAX_CARRY_AHEAD_S: f64 = 0.1;
@@ -49,9 +50,10 @@ const MAX_CARRY_AHEAD_S: f64 = 0.1;
 /// every 20 s).
 const GYRO_HISTORY_S: f64 = 40.0;
 /// The autopilot's tilt counts as drifted once it is this far (RMS per
-/// axis) beyond how far ours was from it with GPS: less is within what
-/// braking and turning do to ours unaided.
-const MIN_SHOWN_DRIFT_RAD: f64 = 1.0 * std::f64::consts::PI / 180.0;
+/// axis) beyond how far ours was from it with GPS and beyond twice our own
+/// σ: at an inclination of 60° and more, half a degree of tilt is a degree
+/// of heading.
+const MIN_SHOWN_DRIFT_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
 /// Speed assumed for the centripetal error of our unaided tilt in a turn
 /// when GPS never gave one, m/s.
 const UNAIDED_SPEED_M_S: f64 = 5.0;
@@ -435,6 +437,15 @@ impl Inertial {
         }
     }
 
+    /// Without GPS, our own compensated heading at `t_s` keeps the gyro's
+    /// bias in check: it owes nothing to the gyro, and the autopilot that
+    /// follows what we send does not enter it.
+    pub fn check_gyro_with_heading(&mut self, t_s: f64, yaw_rad: f64, variance_rad2: f64) {
+        if !self.gps_healthy() {
+            self.gyro.observe_reference(t_s, yaw_rad, variance_rad2);
+        }
+    }
+
     /// A yaw known at `anchor.t_s` carried by the gyro to `t_s` (at most a
     /// little past the last gyro sample); `None` where the gyro does not
     /// reach.
@@ -489,6 +500,29 @@ mod tests {
             gyro_rad_s: [0.0, 0.0, 0.01],
             specific_force_m_s2: [0.0, 0.0, -tilt::GRAVITY_M_S2],
         }
+    }
+
+    #[test]
+    fn given_gps_lost_when_our_heading_holds_still_then_the_gyros_bias_is_learned_from_it_and_not_before(
+    ) {
+        // At rest, the gyro reads 0.01 rad/s: all of it bias.
+        let mut i = Inertial::new(None, 0.0);
+        let mut t = 0.0;
+        let mut run = |i: &mut Inertial, until: f64| {
+            while t < until {
+                t += 0.04;
+                i.on_imu(t, &imu_at_rest(), Some((0.0, 0.0)));
+                if (t % 1.0) < 0.04 {
+                    i.check_gyro_with_heading(t, 0.0, 1e-4);
+                }
+            }
+        };
+        run(&mut i, 60.0);
+        assert!(i.gyro.bias_rad_s().abs() < 1e-6, "{}", i.gyro.bias_rad_s());
+        i.set_gps_healthy(60.0, false, false);
+        run(&mut i, 300.0);
+        let b = i.gyro.bias_rad_s();
+        assert!((b - 0.01).abs() < 1e-3, "{b}");
     }
 
     #[test]

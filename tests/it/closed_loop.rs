@@ -7,9 +7,9 @@
 use magbridge::config::Config;
 use magbridge::estimator::angle;
 use magbridge::replay::report::ErrorStats;
-use magbridge::sim::autopilot::Ekf3Params;
+use magbridge::sim::autopilot::{Ekf3Params, GyroBias};
 use magbridge::sim::closed_loop::{self, ClosedLoopOptions, ClosedLoopReport};
-use magbridge::sim::{AutopilotKind, Scenario, SimOptions};
+use magbridge::sim::{AutopilotKind, GyroError, Scenario, SimOptions};
 use mavlink::dialects::ardupilotmega::MavMessage;
 
 /// 10 min with GPS, a 120 s outage, 60 s with GPS back.
@@ -109,7 +109,6 @@ fn given_the_same_options_when_the_closed_loop_runs_twice_then_the_reports_are_i
 /// The in-project acceptance of the work on how ArduPilot consumes our
 /// heading.
 #[test]
-#[ignore = "the autopilot's outage yaw is 1.95° RMS (seed 1) and 1.88° (seed 2); sent 1.46° and 1.38°, compensated 1.46° and 1.83° against 0.41° and 0.49° with GPS, its tilt error 0.84° and 1.07°; arming at 30 s and the STATUSTEXTs hold"]
 fn given_the_rover_course_when_the_core_closes_the_loop_then_the_autopilot_yaw_is_within_1_deg_rms_through_the_outage(
 ) {
     for seed in [1, 2] {
@@ -219,15 +218,11 @@ fn given_the_gentle_course_when_gps_is_healthy_then_our_compensated_heading_is_w
         assert!(autopilot > 5.0, "{autopilot}");
         assert!(compensated <= 1.5, "{compensated}");
         assert!(sent < autopilot / 3.0, "{sent} vs {autopilot}");
-        // Through the outage: today's figures are 1.68° and 1.89° RMS sent,
-        // 2.07° and 2.26° for the autopilot's yaw.
-        assert!(rms(&r.sent_yaw.outage) < 2.5, "{:?}", r.sent_yaw);
-        assert!(rms(&r.autopilot_yaw.outage) < 3.0, "{:?}", r.autopilot_yaw);
+        assert!(rms(&r.autopilot_yaw.outage) < 1.5, "{:?}", r.autopilot_yaw);
     }
 }
 
 #[test]
-#[ignore = "sent with GPS 1.43° RMS (seed 1) and 1.54° (seed 2), compensated 1.04° both; through the outage sent 1.68° and 1.89°, compensated 1.84° and 2.41°"]
 fn given_the_gentle_course_when_gps_is_healthy_then_lost_then_the_sent_heading_stays_within_1_5_deg(
 ) {
     for seed in [1, 2] {
@@ -238,5 +233,36 @@ fn given_the_gentle_course_when_gps_is_healthy_then_lost_then_the_sent_heading_s
             r.sent_yaw
         );
         assert!(rms(&r.sent_yaw.outage) <= 1.5, "{:?}", r.sent_yaw);
+    }
+}
+
+/// A gyro whose bias walks 4.5e-4 rad/s/√s on every axis (a random walk ten
+/// times what SITL's drift does in two minutes, a hundred times a real
+/// MEMS gyro's): the gyro carry cannot be checked fast enough by our heading.
+/// What must hold: the autopilot still arms, switches and comes back, and
+/// the heading it flies stays within a few degrees.
+#[test]
+fn given_a_gyro_far_worse_than_sitls_when_gps_is_lost_then_the_loop_still_holds_within_a_few_degrees(
+) {
+    for seed in [1, 2] {
+        let mut o = rover_course(seed);
+        o.gyro = GyroError::Walk {
+            rad_s_sqrt_s: GyroBias::SITL_WALK_RAD_S_SQRT_S,
+        };
+        let r = closed_loop::run(
+            &o,
+            Some(&with_source_switch()),
+            &ClosedLoopOptions::default(),
+        )
+        .unwrap();
+        println!(
+            "seed {seed}, a walking gyro bias, magbridge:\n{}",
+            r.human()
+        );
+        let sets: Vec<u8> = r.source_sets.iter().map(|s| s.1).collect();
+        assert_eq!(sets, [2, 1], "{:?}", r.source_sets);
+        assert!(r.armed_at_s.is_some(), "{:?}", r.arming);
+        let out = &r.autopilot_yaw.outage;
+        assert!(rms(out) < 4.0 && max(out) < 8.0, "{out:?}");
     }
 }

@@ -280,6 +280,15 @@ impl Bridge {
             if trained {
                 self.choose_base(p.t_s, compensated.heading_rad, att.yaw_rad);
             }
+            // Without GPS the gyro's bias is checked by the heading we have
+            // earned: not by ATTITUDE, which follows what we send.
+            if !healthy && self.readiness.verdict().is_ok() {
+                self.inertial.check_gyro_with_heading(
+                    p.t_s,
+                    compensated.heading_rad,
+                    compensated.variance_rad2 + anomaly_variance_rad2,
+                );
+            }
             let inertial = &self.inertial;
             let base = self
                 .base
