@@ -266,3 +266,33 @@ fn given_a_gyro_far_worse_than_sitls_when_gps_is_lost_then_the_loop_still_holds_
         assert!(rms(out) < 4.0 && max(out) < 8.0, "{out:?}");
     }
 }
+
+/// The copter survey (lawnmower legs and turns, tilting into them) with
+/// ArduCopter's EKF3: flying, it learns more of its compass than the rover.
+fn copter_survey(seed: u64) -> SimOptions {
+    SimOptions {
+        scenario: Scenario::CopterSurvey,
+        seconds: Some(SECONDS),
+        seed,
+        outages: vec![OUTAGE],
+        ..SimOptions::default().ardupilot_like()
+    }
+}
+
+#[test]
+fn given_the_copter_survey_when_gps_is_lost_then_the_autopilot_flies_a_better_yaw_with_magbridge_than_alone(
+) {
+    for seed in [1, 2] {
+        let o = copter_survey(seed);
+        let base = closed_loop::run(&o, None, &ClosedLoopOptions::default()).unwrap();
+        println!("seed {seed}, copter, the autopilot alone:\n{}", base.human());
+        let r = closed_loop::run(&o, Some(&with_source_switch()), &ClosedLoopOptions::default())
+            .unwrap();
+        println!("seed {seed}, copter, magbridge:\n{}", r.human());
+        let sets: Vec<u8> = r.source_sets.iter().map(|s| s.1).collect();
+        assert_eq!(sets, [2, 1], "{:?}", r.source_sets);
+        assert!(r.armed_at_s.is_some(), "{:?}", r.arming);
+        let (with, without) = (rms(&r.autopilot_yaw.outage), rms(&base.autopilot_yaw.outage));
+        assert!(with < without, "{with} vs {without} alone");
+    }
+}
