@@ -1,4 +1,5 @@
-//! The command line: `demo`, `run`, `check`, `replay`, `simulate`, `evaluate`, `distort`.
+//! The command line: `demo`, `run`, `check`, `replay`, `simulate`, `evaluate`, `distort`,
+//! `params`.
 
 use std::fs::File;
 use std::io::BufWriter;
@@ -72,6 +73,10 @@ pub enum Command {
         /// SVG of heading and errors over time.
         #[arg(long)]
         plot: Option<PathBuf>,
+        /// Save what was learned by the log's end here, as `run` would
+        /// (state.json, written atomically), e.g. for `params`.
+        #[arg(long, value_name = "DIR")]
+        save_state: Option<PathBuf>,
     },
     /// Writes a simulated ArduPilot-like telemetry log with SIMSTATE truth.
     Simulate {
@@ -132,6 +137,23 @@ pub enum Command {
         /// Soft iron matrix "a,b,c;d,e,f;g,h,i".
         #[arg(long, default_value = "1,0,0;0,1,0;0,0,1", allow_hyphen_values = true)]
         soft: String,
+        /// Current term X,Y,Z in milligauss per ampere of SYS_STATUS current.
+        #[arg(long, default_value = "0,0,0", allow_hyphen_values = true)]
+        current: String,
+    },
+    /// Writes the `field` model's calibration, composed with the autopilot's
+    /// own, as ArduPilot COMPASS_* parameters (Mission Planner .param).
+    Params {
+        /// The state directory of `run` or `replay --save-state`.
+        #[arg(long)]
+        state_dir: PathBuf,
+        /// The .param file to write; standard output without it.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Compose with no autopilot calibration where the state holds none
+        /// (an autopilot whose COMPASS_OFS/DIA/ODI/MOT are all unset).
+        #[arg(long)]
+        assume_uncalibrated: bool,
     },
 }
 
@@ -388,6 +410,7 @@ fn run_other(cli: Cli) -> anyhow::Result<()> {
             sent,
             csv,
             plot,
+            save_state,
         } => {
             let cfg = load_config(config.as_deref())?;
             let opts = ReplayOptions {
@@ -398,7 +421,10 @@ fn run_other(cli: Cli) -> anyhow::Result<()> {
                 plot,
                 progress: true,
             };
-            let r = replay::replay(&cfg, &log, &opts)?;
+            let (r, state) = replay::replay_and_learn(&cfg, &log, &opts)?;
+            if let Some(dir) = &save_state {
+                crate::live::store::StateStore::open(dir)?.save(&state)?;
+            }
             if let Some(p) = &report {
                 replay::write_report(&r, p)?;
             }
@@ -461,8 +487,15 @@ fn run_other(cli: Cli) -> anyhow::Result<()> {
             out,
             hard,
             soft,
+            current,
         } => {
             let h = crate::tlog::distort::parse_hard(&hard).map_err(|e| anyhow!("--hard {e}"))?;
+            let c = crate::tlog::distort::parse_hard(&current).map_err(|e| {
+                anyhow!(
+                    "--current {}",
+                    e.replace("milligauss", "milligauss per ampere")
+                )
+            })?;
             let s = crate::tlog::distort::parse_soft(&soft).map_err(|e| anyhow!("--soft {e}"))?;
             if input.is_dir() {
                 return Err(anyhow!(
@@ -473,12 +506,110 @@ fn run_other(cli: Cli) -> anyhow::Result<()> {
             let r = File::open(&input).with_context(|| input.display().to_string())?;
             let tmp = out.with_extension("tlog.partial");
             let w = File::create(&tmp).with_context(|| tmp.display().to_string())?;
-            let stats =
-                crate::tlog::distort::distort(std::io::BufReader::new(r), BufWriter::new(w), h, s)
-                    .map_err(|e| anyhow!("{}: {e}", input.display()))?;
+            let stats = crate::tlog::distort::distort_with_current(
+                std::io::BufReader::new(r),
+                BufWriter::new(w),
+                h,
+                s,
+                c,
+            )
+            .map_err(|e| anyhow!("{}: {e}", input.display()))?;
             std::fs::rename(&tmp, &out).with_context(|| out.display().to_string())?;
             println!("{}: {stats:?}", out.display());
             Ok(())
         }
+        Command::Params {
+            state_dir,
+            out,
+            assume_uncalibrated,
+        } => params(&state_dir, out.as_deref(), assume_uncalibrated),
     }
+}
+
+/// `magbridge params`: the saved field calibration as ArduPilot parameters.
+fn params(state_dir: &Path, out: Option<&Path>, assume_uncalibrated: bool) -> anyhow::Result<()> {
+    use crate::core::compass_cal::{self, ApCompassCal};
+    use crate::estimator::samples::CompassId;
+    let store = crate::live::store::StateStore::new(
+        state_dir,
+        std::sync::Arc::new(crate::live::store::SyncWriter),
+    );
+    let path = store.path();
+    let state = store.load()?.ok_or_else(|| {
+        anyhow!(
+            "{}: no saved state; `magbridge run --state-dir {dir}` or `magbridge replay LOG --save-state {dir}` makes one",
+            path.display(),
+            dir = state_dir.display()
+        )
+    })?;
+    let field = state.model.field().ok_or_else(|| {
+        anyhow!(
+            "{}: the saved model is {:?}; only `field` and `hybrid` learn a calibration ([compensator] model)",
+            path.display(),
+            state.model.name()
+        )
+    })?;
+    let (learned, vertical) = field.learned_where_observed().ok_or_else(|| {
+        anyhow!(
+            "{}: the field model has learned no calibration yet",
+            path.display()
+        )
+    })?;
+    let compass = state.compass.unwrap_or(CompassId::RawImu);
+    if compass_cal::instance_suffix(compass).is_none() {
+        return Err(anyhow!(
+            "{}: the model was trained on {compass:?}, not an ArduPilot compass",
+            path.display()
+        ));
+    }
+    let (current, composed_with) = match compass_cal::from_params(compass, &state.compass_params) {
+        Ok(c) => (c, "the autopilot's own calibration as it reported it".to_string()),
+        Err(_) if assume_uncalibrated => (
+            ApCompassCal::NONE,
+            "no autopilot calibration (--assume-uncalibrated)".to_string(),
+        ),
+        Err(missing) => {
+            return Err(anyhow!(
+                "{}: the autopilot's compass calibration is not in the state (missing {}); connect `magbridge run` to the autopilot once, replay a tlog that holds its parameters, or pass --assume-uncalibrated if it applies none",
+                path.display(),
+                missing.join(", ")
+            ))
+        }
+    };
+    let composed = compass_cal::compose(&current, &learned, field.current_learned())
+        .map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    let mut header = vec![
+        format!(
+            "magbridge {}: the field model's calibration",
+            env!("CARGO_PKG_VERSION")
+        ),
+        format!(
+            "from {} ({} samples learned)",
+            path.display(),
+            field.stats().accepted
+        ),
+        format!("composed with {composed_with}"),
+    ];
+    if !vertical {
+        header.push(
+            "the vehicle never tilted enough to show the vertical: the z axis keeps the autopilot's calibration"
+                .into(),
+        );
+    }
+    if !field.current_learned() {
+        header.push("the current never varied enough: no current term learned".into());
+    }
+    let text = compass_cal::param_file(compass, &composed, &header);
+    match out {
+        Some(p) => {
+            crate::live::store::write_atomic(p, text.as_bytes(), &crate::live::store::SyncWriter)
+                .with_context(|| p.display().to_string())?;
+            for w in &composed.warnings {
+                eprintln!("warning: {w}");
+            }
+            println!("{}: written", p.display());
+        }
+        None => print!("{text}"),
+    }
+    Ok(())
 }

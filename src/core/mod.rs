@@ -6,6 +6,7 @@
 pub mod bridge;
 pub mod check;
 pub mod citizen;
+pub mod compass_cal;
 pub mod following;
 pub mod notices;
 pub mod output;

@@ -40,6 +40,10 @@ pub struct BridgeState {
     pub earth: Option<(EarthField, f64, f64, f64)>,
     /// The VISION_POSITION_ESTIMATE reset counter, so it never repeats.
     pub reset_counter: u8,
+    /// The autopilot's `COMPASS_*` parameters as last reported: the
+    /// calibration already in RAW_IMU's field (`magbridge params`).
+    #[serde(default)]
+    pub compass_params: std::collections::BTreeMap<String, f64>,
 }
 
 /// Why a saved state could not be read, written or used.

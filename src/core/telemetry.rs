@@ -5,7 +5,9 @@
 //! (seconds since its boot, from `time_usec` / `time_boot_ms`); [`BootClock`]
 //! maps them onto the core's one clock.
 
-use mavlink::dialects::ardupilotmega::{GpsFixType, MavAutopilot, MavMessage, MavType};
+use mavlink::dialects::ardupilotmega::{
+    GpsFixType, MavAutopilot, MavMessage, MavParamType, MavType,
+};
 use mavlink::MavHeader;
 
 use crate::config::CompassSource;
@@ -27,7 +29,7 @@ pub struct HeartbeatInfo {
 }
 
 /// One domain sample.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum Telemetry {
     Heartbeat(HeartbeatInfo),
     Mag(MagSample),
@@ -39,6 +41,13 @@ pub enum Telemetry {
         current_a: f64,
     },
     Truth(TruthSample),
+    /// A PARAM_VALUE: its name and the value field as sent (decode with the
+    /// firmware: [`crate::core::check::decode`]).
+    Param {
+        name: String,
+        param_type: MavParamType,
+        value: f32,
+    },
 }
 
 /// Boot times above this are UNIX epoch times, not uptime (about 3 years).
@@ -167,6 +176,11 @@ pub fn from_mavlink(header: &MavHeader, msg: &MavMessage) -> Option<Telemetry> {
         }),
         MavMessage::SYS_STATUS(m) if m.current_battery >= 0 => Telemetry::Battery {
             current_a: m.current_battery as f64 / 100.0,
+        },
+        MavMessage::PARAM_VALUE(m) => Telemetry::Param {
+            name: m.param_id.to_str().ok()?.to_string(),
+            param_type: m.param_type,
+            value: m.param_value,
         },
         MavMessage::SIMSTATE(m) => Telemetry::Truth(TruthSample {
             roll_rad: m.roll as f64,

@@ -6,12 +6,14 @@ use mavlink::{MavHeader, Message};
 
 use super::signing::Verdict;
 use super::{LinkCounters, RunSummary, FAULT_REPORT_EVERY_S};
-use crate::config::Config;
+use crate::config::{CompassSource, Config};
 use crate::core::bridge::{Bridge, Event, NoObserver, Observer, Outgoing};
 use crate::core::check::{self as setup, ParamReader, Vehicle};
 use crate::core::citizen::{self, RateMonitor, SourceSwitch, StreamRequests};
 use crate::core::notices::{Notice, Severity};
+use crate::core::output::Firmware;
 use crate::estimator::gps::GpsState;
+use crate::estimator::samples::CompassId;
 
 /// The link's health as the core sees it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -261,7 +263,13 @@ impl LiveCore {
         };
         let cfg = &self.cfg;
         let reader = self.params.get_or_insert_with(|| {
-            ParamReader::new(firmware, setup::wanted(firmware, vehicle, cfg))
+            let mut names = setup::wanted(firmware, vehicle, cfg);
+            // The compass calibration already in RAW_IMU's field, kept with
+            // the state for `magbridge params`.
+            if firmware == Firmware::ArduPilot {
+                names.extend(crate::core::compass_cal::wanted(configured_compass(cfg)));
+            }
+            ParamReader::new(firmware, names)
         });
         let mut requests = Vec::new();
         reader.poll(wall_s, target, &mut requests);
@@ -434,4 +442,14 @@ pub struct Status {
     pub autopilot_following: Option<bool>,
     /// Measured RAW_IMU, ATTITUDE, GPS_RAW_INT, SYS_STATUS rates, Hz.
     pub rates_hz: [Option<f64>; 4],
+}
+
+/// The ArduPilot compass whose calibration is read at connect: the
+/// configured one, compass 1 (RAW_IMU) unless another is chosen.
+fn configured_compass(cfg: &Config) -> CompassId {
+    match cfg.input.compass {
+        CompassSource::ScaledImu2 => CompassId::ScaledImu2,
+        CompassSource::ScaledImu3 => CompassId::ScaledImu3,
+        _ => CompassId::RawImu,
+    }
 }

@@ -222,6 +222,7 @@ mod tests {
             position: Some((47.1, 8.2, 400.0)),
             earth: None,
             reset_counter: 3,
+            compass_params: [("COMPASS_OFS_X".to_string(), 12.5)].into(),
         }
     }
 

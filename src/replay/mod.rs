@@ -17,6 +17,7 @@ use mavlink::{MavlinkVersion, Message};
 
 use crate::config::Config;
 use crate::core::bridge::{Bridge, Event, Observer, Outgoing};
+use crate::core::state::BridgeState;
 use crate::estimator::angle;
 use crate::estimator::gps::GpsState;
 use crate::replay::plot::{PlotData, PlotPoint};
@@ -370,6 +371,19 @@ fn write_err(path: &Path) -> impl Fn(io::Error) -> ReplayError + '_ {
 /// # Errors
 /// The log cannot be opened or read, holds no MAVLink packet, or an output file cannot be written.
 pub fn replay(cfg: &Config, log: &Path, opts: &ReplayOptions) -> Result<Report, ReplayError> {
+    replay_and_learn(cfg, log, opts).map(|(report, _)| report)
+}
+
+/// [`replay`], and what the bridge had learned at the log's end: the state
+/// `run` would have saved (for `replay --save-state`, and `params` after it).
+///
+/// # Errors
+/// As [`replay`].
+pub fn replay_and_learn(
+    cfg: &Config,
+    log: &Path,
+    opts: &ReplayOptions,
+) -> Result<(Report, BridgeState), ReplayError> {
     let use_simstate = has_simstate(log)?;
     let file = open_log(log)?;
     let total = file.metadata().map(|m| m.len()).unwrap_or(0);
@@ -517,7 +531,7 @@ pub fn replay(cfg: &Config, log: &Path, opts: &ReplayOptions) -> Result<Report, 
 
     let counters = bridge.counters();
     let share = |k: u64| (eval.sent.n() > 0).then(|| k as f64 / eval.sent.n() as f64);
-    Ok(Report {
+    let report = Report {
         log: log.display().to_string(),
         model: bridge.model_name().to_string(),
         messages: stats.records,
@@ -550,7 +564,8 @@ pub fn replay(cfg: &Config, log: &Path, opts: &ReplayOptions) -> Result<Report, 
         unscored: eval.no_truth,
         tlog: stats,
         counters,
-    })
+    };
+    Ok((report, bridge.snapshot()))
 }
 
 /// How the magnetometer delay is known, for the report.

@@ -1,5 +1,7 @@
 //! Synthetic compass errors: copies a tlog with every magnetometer vector
-//! distorted by hard and soft iron, m' = S·m + h (body frame, milligauss).
+//! distorted by hard and soft iron and the battery current,
+//! m' = S·m + h + c·I (body frame, milligauss; `I` the latest SYS_STATUS
+//! current, 0 before one or when it is unknown).
 //!
 //! Simulator logs have a near-perfect magnetometer; distorting them gives a
 //! compensator something to learn while SIMSTATE still holds the truth.
@@ -23,7 +25,7 @@
 use std::io::{self, BufWriter, Read, Write};
 
 use mavlink::dialects::ardupilotmega::{
-    MavMessage, HIGHRES_IMU_DATA, RAW_IMU_DATA, SCALED_IMU2_DATA, SCALED_IMU3_DATA,
+    MavMessage, HIGHRES_IMU_DATA, RAW_IMU_DATA, SCALED_IMU2_DATA, SCALED_IMU3_DATA, SYS_STATUS_DATA,
 };
 use mavlink::MessageData;
 use serde::Serialize;
@@ -75,11 +77,46 @@ pub fn distort<R: Read, W: Write>(
     hard_mgauss: [f64; 3],
     soft: [[f64; 3]; 3],
 ) -> Result<DistortStats, DistortError> {
-    let iron = Iron::new(hard_mgauss, soft)?;
+    distort_with_current(input, output, hard_mgauss, soft, [0.0; 3])
+}
+
+/// [`distort`] with a current term `c` (mG per ampere of SYS_STATUS's
+/// `current_battery`).
+///
+/// # Errors
+/// As [`distort`]; a non-finite `c` too.
+pub fn distort_with_current<R: Read, W: Write>(
+    input: R,
+    output: W,
+    hard_mgauss: [f64; 3],
+    soft: [[f64; 3]; 3],
+    current_mgauss_per_a: [f64; 3],
+) -> Result<DistortStats, DistortError> {
+    for (i, &value) in current_mgauss_per_a.iter().enumerate() {
+        if !value.is_finite() {
+            return Err(DistortError::NonFinite {
+                name: format!("current term[{i}]"),
+                value,
+            });
+        }
+    }
+    let mut iron = Iron::new(hard_mgauss, soft)?;
+    let base_hard = iron.hard_mgauss;
     let mut reader = TlogReader::new(input);
     let mut writer = TlogWriter::new(BufWriter::with_capacity(64 * 1024, output));
     let mut stats = DistortStats::default();
     while let Some(record) = reader.next_record().map_err(DistortError::Read)? {
+        if record.frame.msg_id() == SYS_STATUS_DATA::ID {
+            if let Ok(MavMessage::SYS_STATUS(st)) = record.frame.parse() {
+                // −1: the autopilot does not measure it.
+                let amps = if st.current_battery >= 0 {
+                    f64::from(st.current_battery) / 100.0
+                } else {
+                    0.0
+                };
+                iron.hard_mgauss = [0, 1, 2].map(|i| base_hard[i] + current_mgauss_per_a[i] * amps);
+            }
+        }
         let frame = match iron.apply_to_frame(&record.frame, &mut stats) {
             Some(modified) => {
                 stats.modified += 1;

@@ -195,3 +195,78 @@ fn no_autopilot_is_a_link_error_exit_2() {
     assert_eq!(o.status.code(), Some(2), "{e}");
     assert!(e.contains("no heartbeat from an autopilot"), "{e}");
 }
+
+/// `run` reads the autopilot's compass calibration at connect with the setup
+/// parameters and keeps it in the state; `params` composes with it.
+#[test]
+fn run_keeps_the_autopilots_compass_calibration_and_params_composes_with_it() {
+    let mut table = good_rover();
+    let calibration = [
+        ("COMPASS_OFS_X", 25.0),
+        ("COMPASS_OFS_Y", -40.0),
+        ("COMPASS_OFS_Z", 10.0),
+        ("COMPASS_DIA_X", 1.0),
+        ("COMPASS_DIA_Y", 1.0),
+        ("COMPASS_DIA_Z", 1.0),
+        ("COMPASS_ODI_X", 0.0),
+        ("COMPASS_ODI_Y", 0.0),
+        ("COMPASS_ODI_Z", 0.0),
+        ("COMPASS_MOT_X", 0.0),
+        ("COMPASS_MOT_Y", 0.0),
+        ("COMPASS_MOT_Z", 0.0),
+        ("COMPASS_SCALE", 0.0),
+        ("COMPASS_MOTCT", 0.0),
+    ];
+    table.extend(calibration);
+    let ap = fake_autopilot(MavType::MAV_TYPE_GROUND_ROVER, table);
+    let dir = tempfile::tempdir().unwrap();
+    let state_dir = dir.path().join("state");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_magbridge"))
+        .args([
+            "run",
+            "--config",
+            rover_config().to_str().unwrap(),
+            "--connect",
+            &format!("udpout:127.0.0.1:{}", ap.port),
+            "--state-dir",
+            state_dir.to_str().unwrap(),
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // The setup parameters and the calibration are asked for in batches.
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    while ap.requests.load(Ordering::Relaxed) < 26 && std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let k = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(k.success());
+    assert!(child.wait().unwrap().success());
+
+    let text = std::fs::read_to_string(state_dir.join("state.json")).unwrap();
+    let state: serde_json::Value = serde_json::from_str(&text).unwrap();
+    for (name, value) in calibration {
+        assert_eq!(
+            state["compass_params"][name].as_f64(),
+            Some(f64::from(value)),
+            "{name} in {}",
+            state["compass_params"]
+        );
+    }
+    assert!(state["compass_params"].get("VISO_TYPE").is_none());
+
+    // No magnetometer sample yet: nothing learned to give back, and said so
+    // (the autopilot's calibration is there, so that is not what is missing).
+    let o = Command::new(env!("CARGO_BIN_EXE_magbridge"))
+        .args(["params", "--state-dir", state_dir.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("learned no calibration yet"), "{err}");
+}

@@ -285,14 +285,24 @@ fn given_the_copter_survey_when_gps_is_lost_then_the_autopilot_flies_a_better_ya
     for seed in [1, 2] {
         let o = copter_survey(seed);
         let base = closed_loop::run(&o, None, &ClosedLoopOptions::default()).unwrap();
-        println!("seed {seed}, copter, the autopilot alone:\n{}", base.human());
-        let r = closed_loop::run(&o, Some(&with_source_switch()), &ClosedLoopOptions::default())
-            .unwrap();
+        println!(
+            "seed {seed}, copter, the autopilot alone:\n{}",
+            base.human()
+        );
+        let r = closed_loop::run(
+            &o,
+            Some(&with_source_switch()),
+            &ClosedLoopOptions::default(),
+        )
+        .unwrap();
         println!("seed {seed}, copter, magbridge:\n{}", r.human());
         let sets: Vec<u8> = r.source_sets.iter().map(|s| s.1).collect();
         assert_eq!(sets, [2, 1], "{:?}", r.source_sets);
         assert!(r.armed_at_s.is_some(), "{:?}", r.arming);
-        let (with, without) = (rms(&r.autopilot_yaw.outage), rms(&base.autopilot_yaw.outage));
+        let (with, without) = (
+            rms(&r.autopilot_yaw.outage),
+            rms(&base.autopilot_yaw.outage),
+        );
         assert!(with < without, "{with} vs {without} alone");
     }
 }

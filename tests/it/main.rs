@@ -17,6 +17,7 @@ mod input;
 mod link_security;
 mod live;
 mod models;
+mod params;
 mod persistence;
 mod poisoning;
 mod readiness;

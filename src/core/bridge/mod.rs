@@ -17,9 +17,9 @@ mod tests;
 pub use events::{Counters, Event, MagEvent, NoObserver, Observer, Outgoing, Refusal};
 use mag::PendingMag;
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 
-use mavlink::dialects::ardupilotmega::MavMessage;
+use mavlink::dialects::ardupilotmega::{MavMessage, MavParamType};
 use mavlink::MavHeader;
 
 use crate::config::Config;
@@ -43,6 +43,11 @@ use crate::estimator::readiness::{NotReady, Readiness};
 use crate::estimator::reference::TrainingReference;
 use crate::estimator::reference_guard::{PositionGuard, PositionSource, ReferenceGuard};
 use crate::estimator::wavelet::WaveletDenoiser;
+
+/// The autopilot's parameters kept: its compass calibration.
+const COMPASS_PARAM_PREFIX: &str = "COMPASS_";
+/// ArduPilot has about 70 `COMPASS_*` parameters; a flood of names is not kept.
+const MAX_COMPASS_PARAMS: usize = 128;
 
 /// The sans-I/O bridge.
 pub struct Bridge {
@@ -70,6 +75,8 @@ pub struct Bridge {
     next_send_s: f64,
     sequence: u8,
     reset_counter: u8,
+    /// The autopilot's `COMPASS_*` parameters as it reported them.
+    compass_params: BTreeMap<String, f64>,
     first_recv_us: Option<u64>,
     recv_us: u64,
     forced_outages: Vec<(f64, f64)>,
@@ -144,6 +151,7 @@ impl Bridge {
             next_send_s: f64::NEG_INFINITY,
             sequence: 0,
             reset_counter: 0,
+            compass_params: BTreeMap::new(),
             first_recv_us: None,
             recv_us: 0,
             forced_outages: Vec::new(),
@@ -181,6 +189,7 @@ impl Bridge {
             position: self.position,
             earth: self.earth,
             reset_counter: self.reset_counter,
+            compass_params: self.compass_params.clone(),
         }
     }
 
@@ -207,6 +216,9 @@ impl Bridge {
             .earth
             .filter(|e| e.0.declination_rad.is_finite() && e.1.is_finite() && e.2.is_finite());
         b.reset_counter = st.reset_counter;
+        b.compass_params = st.compass_params;
+        b.compass_params
+            .retain(|n, v| n.starts_with(COMPASS_PARAM_PREFIX) && v.is_finite());
         b.expect_system_id = st.system_id;
         b.expect_compass = st.compass;
         b.check_vehicle();
@@ -388,12 +400,36 @@ impl Bridge {
                 pitch_rad: t.pitch_rad,
                 yaw_rad: t.yaw_rad,
             }),
+            Some(Telemetry::Param {
+                name,
+                param_type,
+                value,
+            }) => self.on_param(&name, param_type, value),
         }
         let was = self.gps.state();
         let reason = self.gps.on_time(self.clock.now_s(), self.forced());
         self.gps_changed(was, reason, obs);
         self.maybe_send(out, obs);
         self.narrate(out);
+    }
+
+    /// A parameter the autopilot reported: its compass calibration is kept
+    /// (with the state) for `magbridge params`.
+    fn on_param(&mut self, name: &str, param_type: MavParamType, value: f32) {
+        let value =
+            crate::core::check::decode(self.firmware.unwrap_or(Firmware::Other), param_type, value);
+        if !name.starts_with(COMPASS_PARAM_PREFIX) || !value.is_finite() {
+            return;
+        }
+        if self.compass_params.len() < MAX_COMPASS_PARAMS || self.compass_params.contains_key(name)
+        {
+            self.compass_params.insert(name.to_string(), value);
+        }
+    }
+
+    /// The autopilot's `COMPASS_*` parameters heard so far.
+    pub fn compass_params(&self) -> &BTreeMap<String, f64> {
+        &self.compass_params
     }
 
     /// The autopilot acknowledged (or never acknowledged) the EKF source set

@@ -261,6 +261,93 @@ impl FieldModel {
         })
     }
 
+    /// σ of each parameter of each row `[A_r0, A_r1, A_r2, b_r (mG), k_r (mG/A)]`.
+    pub fn parameter_sigmas(&self) -> [[f64; N]; 3] {
+        let p = self.fit.covariance();
+        let unit = [
+            1.0,
+            1.0,
+            1.0,
+            FIELD_SCALE_MG,
+            FIELD_SCALE_MG / CURRENT_SCALE_A,
+        ];
+        std::array::from_fn(|r| {
+            std::array::from_fn(|i| (self.sigma2(r) * p[i][i]).max(0.0).sqrt() * unit[i])
+        })
+    }
+
+    /// σ of the learned current coefficient `k = A·c` per axis, mG/A.
+    pub fn current_sigma_mgauss_per_a(&self) -> [f64; 3] {
+        let p = self.fit.covariance();
+        std::array::from_fn(|r| {
+            (self.sigma2(r) * p[4][4]).max(0.0).sqrt() * FIELD_SCALE_MG / CURRENT_SCALE_A
+        })
+    }
+
+    /// The current's coefficient is known: its σ is below half the prior's
+    /// on every axis (the current has varied while the model learned).
+    pub fn current_learned(&self) -> bool {
+        let half = 0.5 * self.cfg.prior_current_sigma_mgauss_per_a;
+        self.current_sigma_mgauss_per_a().iter().all(|s| *s < half)
+    }
+
+    /// The vertical (the `m_z` column and the `z` row) is known: its σ is a
+    /// twentieth of the prior's. A vehicle that never tilts leaves it at
+    /// the prior, confounded with the offsets.
+    pub fn vertical_observed(&self) -> bool {
+        let limit = self.cfg.prior_soft_sigma / 20.0;
+        self.parameter_sigmas().iter().all(|row| row[2] < limit)
+    }
+
+    /// The mean field the model was fitted on, mG (weighted as the fit
+    /// forgets); `None` before any sample.
+    pub fn mean_field_mgauss(&self) -> Option<[f64; 3]> {
+        let info = self.fit.information();
+        let n = info[3][3];
+        (n > 1.0 && n.is_finite()).then(|| std::array::from_fn(|i| info[i][3] / n * FIELD_SCALE_MG))
+    }
+
+    /// [`FieldModel::learned`], with what the data has not shown left as it
+    /// was: where the vertical is unobserved (see
+    /// [`FieldModel::vertical_observed`]) the `z` row is the identity and the
+    /// `m_z` column's share, at the mean `m_z` seen, moves into the
+    /// horizontal offsets, so the level heading is unchanged; the current
+    /// term only where [`FieldModel::current_learned`]. The flag says whether
+    /// the vertical was kept.
+    pub fn learned_where_observed(&self) -> Option<(Calibration, bool)> {
+        let t = self.fit.theta();
+        let mut a = nalgebra::Matrix3::from_fn(|r, c| t[r][c]);
+        let mut b = nalgebra::Vector3::from_fn(|r, _| -t[r][3] * FIELD_SCALE_MG);
+        let mut k = nalgebra::Vector3::from_fn(|r, _| -t[r][4] * FIELD_SCALE_MG / CURRENT_SCALE_A);
+        let vertical = self.vertical_observed();
+        if !vertical {
+            let mz = self.mean_field_mgauss()?[2];
+            for r in 0..2 {
+                b[r] -= a[(r, 2)] * mz;
+                a[(r, 2)] = 0.0;
+            }
+            a[(2, 0)] = 0.0;
+            a[(2, 1)] = 0.0;
+            a[(2, 2)] = 1.0;
+            b[2] = 0.0;
+            k[2] = 0.0;
+        }
+        if !self.current_learned() {
+            k = nalgebra::Vector3::zeros();
+        }
+        let s = a.try_inverse()?;
+        let h = s * b;
+        let c = s * k;
+        Some((
+            Calibration {
+                soft_iron: std::array::from_fn(|r| std::array::from_fn(|col| s[(r, col)])),
+                hard_iron_mgauss: [h[0], h[1], h[2]],
+                current_mgauss_per_a: [c[0], c[1], c[2]],
+            },
+            vertical,
+        ))
+    }
+
     /// The parameter covariance shared by the rows, over their noise (Λ⁻¹).
     pub fn covariance(&self) -> [[f64; N]; N] {
         self.fit.covariance()

@@ -249,6 +249,12 @@ pub struct HybridState {
     residual: Box<ModelState>,
 }
 
+impl HybridState {
+    pub fn field(&self) -> &FieldModel {
+        &self.field
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

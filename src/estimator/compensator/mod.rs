@@ -189,6 +189,18 @@ pub enum ModelState {
     Residual(residual::ResidualNet),
 }
 
+impl ModelState {
+    /// The field calibration in it: the `field` model's, or the one inside
+    /// `hybrid`.
+    pub fn field(&self) -> Option<&field::FieldModel> {
+        match self {
+            ModelState::Field(f) => Some(f),
+            ModelState::Hybrid(h) => Some(h.field()),
+            _ => None,
+        }
+    }
+}
+
 /// A saved model that does not fit the configuration.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum RestoreError {
