@@ -501,6 +501,19 @@ impl GyroYaw {
         })
     }
 
+    /// The part of the increment's variance from `t0_s` to `t1_s` that a
+    /// constant drift does not explain: the integrated noise, the scale
+    /// error over the turning done, the bias's walk. A filter that follows
+    /// a constant drift on its own (the heading fusion's rate) keeps only this.
+    pub fn wander_variance(&self, t0_s: f64, t1_s: f64) -> Option<f64> {
+        let a = self.cumulative_at(t0_s)?;
+        let b = self.cumulative_at(t1_s)?;
+        let (dg, dv) = (b.0 - a.0, (b.2 - a.2).abs());
+        let span = (t1_s - t0_s).abs();
+        let walk = self.bias_walk().powi(2) * span.powi(3) / 3.0;
+        Some(dv + (self.p[2][2] * dg * dg).max(0.0) + walk)
+    }
+
     /// The increment from `t0_s` to the last gyro sample.
     pub fn increment_since(&self, t0_s: f64) -> Option<YawIncrement> {
         self.increment(t0_s, self.last_time_s()?)
@@ -614,6 +627,25 @@ mod tests {
         assert!((half.yaw_rad - deg(36.0 * 5.01)).abs() < 1e-9);
         assert!(inc.variance_rad2 > half.variance_rad2);
         assert!(g.increment(-1.0, 5.0).is_none());
+    }
+
+    #[test]
+    fn given_an_unlearned_bias_when_asked_what_a_constant_drift_does_not_explain_then_the_bias_is_left_out(
+    ) {
+        let (mut still, mut turning) = (GyroYaw::default(), GyroYaw::default());
+        for k in 0..=1000 {
+            let t = f64::from(k) * 0.02;
+            still.propagate(t, [0.0, 0.0, 0.0], 0.0, 0.0);
+            turning.propagate(t, [0.0, 0.0, deg(36.0)], 0.0, 0.0);
+        }
+        let full = still.increment(5.0, 20.0).unwrap().variance_rad2;
+        let wander = still.wander_variance(5.0, 20.0).unwrap();
+        // The prior bias over 15 s is most of the increment's variance.
+        assert!(wander > 0.0 && wander < 0.1 * full, "{wander} vs {full}");
+        // Turning, the scale error's share counts.
+        let turned = turning.wander_variance(5.0, 20.0).unwrap();
+        assert!(turned > 10.0 * wander, "{turned} vs {wander}");
+        assert!(still.wander_variance(-5.0, 20.0).is_none());
     }
 
     #[test]

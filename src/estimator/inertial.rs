@@ -461,6 +461,13 @@ impl Inertial {
         self.gyro.increment(t0_s, t1_s).map(|i| i.yaw_rad)
     }
 
+    /// What of the gyro's yaw change from `t0_s` to `t1_s` a constant drift
+    /// does not explain, as a variance, rad² (see
+    /// [`GyroYaw::wander_variance`]).
+    pub fn gyro_wander_variance(&self, t0_s: f64, t1_s: f64) -> Option<f64> {
+        self.gyro.wander_variance(t0_s, t1_s)
+    }
+
     /// The compass-free yaws carried to `t_s`.
     pub fn compass_free_at(&self, t_s: f64) -> CompassFree {
         let at = |y: YawAt| {

@@ -69,7 +69,6 @@ fn copter_survey_meets_the_2_sigma_target_and_is_not_far_off_at_1_sigma() {
 }
 
 #[test]
-#[ignore = "with the ground-vehicle tilt filter the σ at the outage start is 0.41° (0.34° with the tilt without a speed state) and no longer grows to the end (0.40°); the shares within 1σ / 2σ hold (0.548 / 0.857)"]
 fn car_loop_uncertainty_stays_at_its_measured_level() {
     let (c1, c2, early, late) = coverage(Scenario::CarLoop);
     eprintln!("car: within 1σ {c1:.3}, 2σ {c2:.3}; σ {early:.2}° → {late:.2}°");

@@ -98,7 +98,19 @@ impl Bridge {
             .base
             .yaw(now, att.yaw_rad + rate * dt, |a, t| inertial.carry(a, t));
         let (yaw, var) = self.fusion.heading(now, yaw_now)?;
-        Some((att, yaw, var))
+        // The fused offset is a mean over τ of heading minus track, and its
+        // rate follows a constant drift: a gyro carrying the track brings
+        // what else it does over that long into it.
+        let tau = self.cfg.output.fusion_tau_s;
+        let carry = if self.base.on_gyro() && tau > 0.0 {
+            inertial
+                .gyro_wander_variance(now - tau, now)
+                .filter(|v| v.is_finite() && *v >= 0.0)
+                .unwrap_or(0.0)
+        } else {
+            0.0
+        };
+        Some((att, yaw, var + carry))
     }
 
     fn push_out(&mut self, out: &mut Vec<Outgoing>, msg: MavMessage) {
