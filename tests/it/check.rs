@@ -197,27 +197,12 @@ fn no_autopilot_is_a_link_error_exit_2() {
 }
 
 /// `run` reads the autopilot's compass calibration at connect with the setup
-/// parameters and keeps it in the state; `params` composes with it.
+/// parameters and keeps it in the state for `params`.
 #[test]
-fn run_keeps_the_autopilots_compass_calibration_and_params_composes_with_it() {
+fn run_keeps_the_autopilots_compass_calibration_in_the_state() {
     let mut table = good_rover();
-    let calibration = [
-        ("COMPASS_OFS_X", 25.0),
-        ("COMPASS_OFS_Y", -40.0),
-        ("COMPASS_OFS_Z", 10.0),
-        ("COMPASS_DIA_X", 1.0),
-        ("COMPASS_DIA_Y", 1.0),
-        ("COMPASS_DIA_Z", 1.0),
-        ("COMPASS_ODI_X", 0.0),
-        ("COMPASS_ODI_Y", 0.0),
-        ("COMPASS_ODI_Z", 0.0),
-        ("COMPASS_MOT_X", 0.0),
-        ("COMPASS_MOT_Y", 0.0),
-        ("COMPASS_MOT_Z", 0.0),
-        ("COMPASS_SCALE", 0.0),
-        ("COMPASS_MOTCT", 0.0),
-    ];
-    table.extend(calibration);
+    let calibration = crate::common::compass_calibration([25.0, -40.0, 10.0], 1.0);
+    table.extend(calibration.iter().copied());
     let ap = fake_autopilot(MavType::MAV_TYPE_GROUND_ROVER, table);
     let dir = tempfile::tempdir().unwrap();
     let state_dir = dir.path().join("state");
@@ -250,7 +235,7 @@ fn run_keeps_the_autopilots_compass_calibration_and_params_composes_with_it() {
 
     let text = std::fs::read_to_string(state_dir.join("state.json")).unwrap();
     let state: serde_json::Value = serde_json::from_str(&text).unwrap();
-    for (name, value) in calibration {
+    for &(name, value) in &calibration {
         assert_eq!(
             state["compass_params"][name].as_f64(),
             Some(f64::from(value)),

@@ -69,3 +69,30 @@ pub fn play(opts: &SimOptions, cfg: &Config) -> (Recorder, Counters) {
     }
     (rec, bridge.counters())
 }
+
+/// An ArduPilot compass 1 calibration with these offsets (mG), the same
+/// diagonal on every axis (0 is how an autopilot says "unset", read as 1),
+/// no off-diagonal, no motor compensation: its 14 `COMPASS_*` parameters.
+pub fn compass_calibration(offsets_mgauss: [f32; 3], diagonal: f32) -> Vec<(&'static str, f32)> {
+    let [x, y, z] = offsets_mgauss;
+    let mut p = vec![
+        ("COMPASS_OFS_X", x),
+        ("COMPASS_OFS_Y", y),
+        ("COMPASS_OFS_Z", z),
+    ];
+    p.extend(["COMPASS_DIA_X", "COMPASS_DIA_Y", "COMPASS_DIA_Z"].map(|n| (n, diagonal)));
+    p.extend(
+        [
+            "COMPASS_ODI_X",
+            "COMPASS_ODI_Y",
+            "COMPASS_ODI_Z",
+            "COMPASS_MOT_X",
+            "COMPASS_MOT_Y",
+            "COMPASS_MOT_Z",
+            "COMPASS_SCALE",
+            "COMPASS_MOTCT",
+        ]
+        .map(|n| (n, 0.0)),
+    );
+    p
+}

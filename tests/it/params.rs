@@ -128,23 +128,8 @@ fn with_parameters(input: &Path, out: &Path, params: &[(&str, f32)]) {
 fn given_a_log_with_the_autopilots_calibration_when_replayed_then_params_composes_with_it() {
     let dir = tempfile::tempdir().unwrap();
     let calibrated = dir.path().join("with_params.tlog");
-    let autopilot = [
-        ("COMPASS_OFS_X", 25.0),
-        ("COMPASS_OFS_Y", -40.0),
-        ("COMPASS_OFS_Z", 10.0),
-        ("COMPASS_DIA_X", 0.0),
-        ("COMPASS_DIA_Y", 0.0),
-        ("COMPASS_DIA_Z", 0.0),
-        ("COMPASS_ODI_X", 0.0),
-        ("COMPASS_ODI_Y", 0.0),
-        ("COMPASS_ODI_Z", 0.0),
-        ("COMPASS_MOT_X", 0.0),
-        ("COMPASS_MOT_Y", 0.0),
-        ("COMPASS_MOT_Z", 0.0),
-        ("COMPASS_SCALE", 0.0),
-        ("COMPASS_MOTCT", 0.0),
-        ("VISO_TYPE", 1.0),
-    ];
+    let mut autopilot = crate::common::compass_calibration([25.0, -40.0, 10.0], 0.0);
+    autopilot.push(("VISO_TYPE", 1.0));
     with_parameters(&log("car-loop_seed1.tlog"), &calibrated, &autopilot);
     let (_, state) =
         replay_and_learn(&Config::embedded(), &calibrated, &ReplayOptions::default()).unwrap();
