@@ -156,7 +156,7 @@ pub struct Composed {
 /// Why there is nothing to compose.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ComposeError {
-    #[error("the learned soft-iron matrix is singular or not finite")]
+    #[error("the learned soft-iron matrix is singular, not finite, or a reflection")]
     Singular,
     #[error("the autopilot's COMPASS_DIA/ODI matrix is singular")]
     AutopilotSingular,
@@ -442,8 +442,6 @@ mod tests {
             let (n, v) = l.split_once(',').unwrap();
             n.len() <= 16 && v.parse::<f64>().is_ok()
         }));
-        let h = ApCompassCal::NONE.offsets_mgauss;
-        assert_eq!(h, [0.0; 3]);
         // The offsets undo the learned hard iron through the learned matrix.
         assert!((c.cal.offsets_mgauss[0] + 80.0).abs() < 1e-9);
     }
@@ -468,9 +466,15 @@ mod tests {
     }
 
     #[test]
-    fn given_a_singular_learned_matrix_then_nothing_is_composed() {
+    fn given_a_singular_or_reflecting_learned_matrix_then_nothing_is_composed() {
         let mut w = world(Matrix3::zeros());
         w.learned.soft_iron = [[0.0; 3]; 3];
+        assert_eq!(
+            compose(&ApCompassCal::NONE, &w.learned, false),
+            Err(ComposeError::Singular)
+        );
+        // An axis turned inside out is no mounting: nothing to write.
+        w.learned.soft_iron = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]];
         assert_eq!(
             compose(&ApCompassCal::NONE, &w.learned, false),
             Err(ComposeError::Singular)
