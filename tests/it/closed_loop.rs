@@ -37,21 +37,32 @@ fn with_source_switch() -> Config {
     cfg
 }
 
-fn closed(seed: u64) -> ClosedLoopReport {
+/// The closed loop of `o` with the core switching source sets, printed
+/// under `label`.
+fn with_magbridge(o: &SimOptions, label: &str) -> ClosedLoopReport {
     let r = closed_loop::run(
-        &rover_course(seed),
+        o,
         Some(&with_source_switch()),
         &ClosedLoopOptions::default(),
     )
     .unwrap();
-    println!("seed {seed}, magbridge:\n{}", r.human());
+    println!("{label}, magbridge:\n{}", r.human());
     r
 }
 
-fn alone(seed: u64) -> ClosedLoopReport {
-    let r = closed_loop::run(&rover_course(seed), None, &ClosedLoopOptions::default()).unwrap();
-    println!("seed {seed}, the autopilot alone (set 1):\n{}", r.human());
+/// The same run with nothing sent: the autopilot on its compass.
+fn without_magbridge(o: &SimOptions, label: &str) -> ClosedLoopReport {
+    let r = closed_loop::run(o, None, &ClosedLoopOptions::default()).unwrap();
+    println!("{label}, the autopilot alone (set 1):\n{}", r.human());
     r
+}
+
+fn closed(seed: u64) -> ClosedLoopReport {
+    with_magbridge(&rover_course(seed), &format!("seed {seed}"))
+}
+
+fn alone(seed: u64) -> ClosedLoopReport {
+    without_magbridge(&rover_course(seed), &format!("seed {seed}"))
 }
 
 fn rms(s: &magbridge::replay::report::Summary) -> f64 {
@@ -197,14 +208,7 @@ fn given_gps_when_driving_gently_then_the_autopilots_yaw_keeps_the_compass_error
 fn gentle(seed: u64) -> ClosedLoopReport {
     let mut o = rover_course(seed);
     o.scenario = Scenario::RoverGentle;
-    let r = closed_loop::run(
-        &o,
-        Some(&with_source_switch()),
-        &ClosedLoopOptions::default(),
-    )
-    .unwrap();
-    println!("seed {seed}, gentle course, magbridge:\n{}", r.human());
-    r
+    with_magbridge(&o, &format!("seed {seed}, gentle course"))
 }
 
 #[test]
@@ -249,16 +253,7 @@ fn given_a_gyro_far_worse_than_sitls_when_gps_is_lost_then_the_loop_still_holds_
         o.gyro = GyroError::Walk {
             rad_s_sqrt_s: GyroBias::SITL_WALK_RAD_S_SQRT_S,
         };
-        let r = closed_loop::run(
-            &o,
-            Some(&with_source_switch()),
-            &ClosedLoopOptions::default(),
-        )
-        .unwrap();
-        println!(
-            "seed {seed}, a walking gyro bias, magbridge:\n{}",
-            r.human()
-        );
+        let r = with_magbridge(&o, &format!("seed {seed}, a walking gyro bias"));
         let sets: Vec<u8> = r.source_sets.iter().map(|s| s.1).collect();
         assert_eq!(sets, [2, 1], "{:?}", r.source_sets);
         assert!(r.armed_at_s.is_some(), "{:?}", r.arming);
@@ -284,18 +279,9 @@ fn given_the_copter_survey_when_gps_is_lost_then_the_autopilot_flies_a_better_ya
 ) {
     for seed in [1, 2] {
         let o = copter_survey(seed);
-        let base = closed_loop::run(&o, None, &ClosedLoopOptions::default()).unwrap();
-        println!(
-            "seed {seed}, copter, the autopilot alone:\n{}",
-            base.human()
-        );
-        let r = closed_loop::run(
-            &o,
-            Some(&with_source_switch()),
-            &ClosedLoopOptions::default(),
-        )
-        .unwrap();
-        println!("seed {seed}, copter, magbridge:\n{}", r.human());
+        let label = format!("seed {seed}, copter");
+        let base = without_magbridge(&o, &label);
+        let r = with_magbridge(&o, &label);
         let sets: Vec<u8> = r.source_sets.iter().map(|s| s.1).collect();
         assert_eq!(sets, [2, 1], "{:?}", r.source_sets);
         assert!(r.armed_at_s.is_some(), "{:?}", r.arming);
