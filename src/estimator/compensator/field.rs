@@ -185,6 +185,21 @@ pub struct FieldModel {
     last_update_t_s: Option<f64>,
 }
 
+/// `S`, `h`, `c` of the inverse map `A`, `b`, `k`; `None` while `A` is singular.
+fn calibration_of(
+    a: nalgebra::Matrix3<f64>,
+    b: nalgebra::Vector3<f64>,
+    k: nalgebra::Vector3<f64>,
+) -> Option<Calibration> {
+    let s = a.try_inverse()?;
+    let (h, c) = (s * b, s * k);
+    Some(Calibration {
+        soft_iron: std::array::from_fn(|r| std::array::from_fn(|col| s[(r, col)])),
+        hard_iron_mgauss: [h[0], h[1], h[2]],
+        current_mgauss_per_a: [c[0], c[1], c[2]],
+    })
+}
+
 /// `φ = [m / F, 1, I / I₀]`.
 fn regressors(field_mgauss: &[f64; 3], current_a: f64) -> [f64; N] {
     [
@@ -247,18 +262,24 @@ impl FieldModel {
 
     /// `S`, `h`, `c` from the fitted inverse map; `None` while `A` is singular.
     pub fn learned(&self) -> Option<Calibration> {
+        let (a, b, k) = self.inverse_map();
+        calibration_of(a, b, k)
+    }
+
+    /// The fitted inverse map `B = A·m − b − k·I`: `A`, `b` (mG), `k` (mG/A).
+    fn inverse_map(
+        &self,
+    ) -> (
+        nalgebra::Matrix3<f64>,
+        nalgebra::Vector3<f64>,
+        nalgebra::Vector3<f64>,
+    ) {
         let t = self.fit.theta();
-        let a = nalgebra::Matrix3::from_fn(|r, c| t[r][c]);
-        let s = a.try_inverse()?;
-        let b = nalgebra::Vector3::from_fn(|r, _| -t[r][3] * FIELD_SCALE_MG);
-        let k = nalgebra::Vector3::from_fn(|r, _| -t[r][4] * FIELD_SCALE_MG / CURRENT_SCALE_A);
-        let h = s * b;
-        let c = s * k;
-        Some(Calibration {
-            soft_iron: std::array::from_fn(|r| std::array::from_fn(|col| s[(r, col)])),
-            hard_iron_mgauss: [h[0], h[1], h[2]],
-            current_mgauss_per_a: [c[0], c[1], c[2]],
-        })
+        (
+            nalgebra::Matrix3::from_fn(|r, c| t[r][c]),
+            nalgebra::Vector3::from_fn(|r, _| -t[r][3] * FIELD_SCALE_MG),
+            nalgebra::Vector3::from_fn(|r, _| -t[r][4] * FIELD_SCALE_MG / CURRENT_SCALE_A),
+        )
     }
 
     /// σ of each parameter of each row `[A_r0, A_r1, A_r2, b_r (mG), k_r (mG/A)]`.
@@ -276,19 +297,11 @@ impl FieldModel {
         })
     }
 
-    /// σ of the learned current coefficient `k = A·c` per axis, mG/A.
-    pub fn current_sigma_mgauss_per_a(&self) -> [f64; 3] {
-        let p = self.fit.covariance();
-        std::array::from_fn(|r| {
-            (self.sigma2(r) * p[4][4]).max(0.0).sqrt() * FIELD_SCALE_MG / CURRENT_SCALE_A
-        })
-    }
-
     /// The current's coefficient is known: its σ is below half the prior's
     /// on every axis (the current has varied while the model learned).
     pub fn current_learned(&self) -> bool {
         let half = 0.5 * self.cfg.prior_current_sigma_mgauss_per_a;
-        self.current_sigma_mgauss_per_a().iter().all(|s| *s < half)
+        self.parameter_sigmas().iter().all(|row| row[4] < half)
     }
 
     /// The vertical (the `m_z` column and the `z` row) is known: its σ is a
@@ -315,10 +328,7 @@ impl FieldModel {
     /// term only where [`FieldModel::current_learned`]. The flag says whether
     /// the vertical was kept.
     pub fn learned_where_observed(&self) -> Option<(Calibration, bool)> {
-        let t = self.fit.theta();
-        let mut a = nalgebra::Matrix3::from_fn(|r, c| t[r][c]);
-        let mut b = nalgebra::Vector3::from_fn(|r, _| -t[r][3] * FIELD_SCALE_MG);
-        let mut k = nalgebra::Vector3::from_fn(|r, _| -t[r][4] * FIELD_SCALE_MG / CURRENT_SCALE_A);
+        let (mut a, mut b, mut k) = self.inverse_map();
         let vertical = self.vertical_observed();
         if !vertical {
             let mz = self.mean_field_mgauss()?[2];
@@ -335,17 +345,7 @@ impl FieldModel {
         if !self.current_learned() {
             k = nalgebra::Vector3::zeros();
         }
-        let s = a.try_inverse()?;
-        let h = s * b;
-        let c = s * k;
-        Some((
-            Calibration {
-                soft_iron: std::array::from_fn(|r| std::array::from_fn(|col| s[(r, col)])),
-                hard_iron_mgauss: [h[0], h[1], h[2]],
-                current_mgauss_per_a: [c[0], c[1], c[2]],
-            },
-            vertical,
-        ))
+        Some((calibration_of(a, b, k)?, vertical))
     }
 
     /// The parameter covariance shared by the rows, over their noise (Λ⁻¹).
