@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 mod error;
+pub mod overrides;
 
 pub use crate::estimator::compensator::{CompensatorConfig, ModelKind};
 pub use crate::estimator::config_check::{check_range, ConfigError, Section};

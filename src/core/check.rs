@@ -439,6 +439,25 @@ pub fn decode(firmware: Firmware, param_type: MavParamType, value: f32) -> f64 {
     }
 }
 
+/// The inverse of [`decode`]: `value` in a PARAM_VALUE's float field as
+/// the firmware's ground stations read it.
+pub fn encode(firmware: Firmware, param_type: MavParamType, value: f64) -> f32 {
+    use MavParamType::*;
+    if firmware != Firmware::Px4 {
+        return value as f32;
+    }
+    let bits = match param_type {
+        MAV_PARAM_TYPE_UINT8 => u32::from(value as u8),
+        MAV_PARAM_TYPE_INT8 => u32::from(value as i8 as u8),
+        MAV_PARAM_TYPE_UINT16 => u32::from(value as u16),
+        MAV_PARAM_TYPE_INT16 => u32::from(value as i16 as u16),
+        MAV_PARAM_TYPE_UINT32 => value as u32,
+        MAV_PARAM_TYPE_INT32 => value as i32 as u32,
+        _ => return value as f32,
+    };
+    f32::from_bits(bits)
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Slot {
     Asking { attempts: u32, next_s: f64 },

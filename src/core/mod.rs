@@ -10,5 +10,6 @@ pub mod compass_cal;
 pub mod following;
 pub mod notices;
 pub mod output;
+pub mod param_server;
 pub mod state;
 pub mod telemetry;

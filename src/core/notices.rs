@@ -62,25 +62,38 @@ impl Notice {
 
     /// The text as sent: prefixed, at most [`TEXT_LEN`] bytes.
     pub fn wire_text(&self) -> String {
-        let mut s = format!("{PREFIX}{}", self.text);
-        if s.len() > TEXT_LEN {
-            let mut cut = TEXT_LEN;
-            while !s.is_char_boundary(cut) {
-                cut -= 1;
-            }
-            s.truncate(cut);
-        }
-        s
+        cut_to_field(format!("{PREFIX}{}", self.text))
     }
 
     pub fn statustext(&self) -> MavMessage {
+        self.statustext_of(self.wire_text())
+    }
+
+    /// The STATUSTEXT without our prefix: for an answer whose text names
+    /// us already (a parameter's `MB_` name), so the reason fits.
+    pub fn unprefixed_statustext(&self) -> MavMessage {
+        self.statustext_of(cut_to_field(self.text.clone()))
+    }
+
+    fn statustext_of(&self, text: String) -> MavMessage {
         MavMessage::STATUSTEXT(STATUSTEXT_DATA {
             severity: self.severity.mav(),
-            text: self.wire_text().as_str().into(),
+            text: text.as_str().into(),
             id: 0,
             chunk_seq: 0,
         })
     }
+}
+
+fn cut_to_field(mut s: String) -> String {
+    if s.len() > TEXT_LEN {
+        let mut cut = TEXT_LEN;
+        while !s.is_char_boundary(cut) {
+            cut -= 1;
+        }
+        s.truncate(cut);
+    }
+    s
 }
 
 /// The rate-limited queue.

@@ -82,6 +82,12 @@ impl HeadingFusion {
         }
     }
 
+    /// A new time constant (a setting changed while running); what was
+    /// fused so far stays.
+    pub fn set_tau_s(&mut self, tau_s: f64) {
+        self.tau_s = tau_s;
+    }
+
     /// How fast the error variance grows with time since the last training
     /// sample, rad²/s, as [`Ageing`] measures it; `None` until it has.
     pub fn set_growth_rad2_s(&mut self, growth_rad2_s: Option<f64>) {

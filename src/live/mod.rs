@@ -23,6 +23,7 @@ use mavlink::ConnectionAddress;
 use tokio::sync::mpsc;
 use tokio::time::Instant;
 
+use crate::config::overrides::Overrides;
 use crate::config::Config;
 use crate::core::bridge::Outgoing;
 use crate::core::state::StateError;
@@ -50,6 +51,8 @@ pub enum LiveError {
     State(#[from] StateError),
     #[error(transparent)]
     Signing(#[from] SigningError),
+    #[error(transparent)]
+    Overrides(#[from] crate::config::ConfigLoadError),
 }
 
 /// What a run did, for the demo and the tests.
@@ -164,6 +167,22 @@ pub async fn run_with_store(
         url: url.to_owned(),
         reason,
     })?;
+    // What the ground station set lies over the config file.
+    let overrides = match &store {
+        Some(s) => Overrides::load(s.dir())?,
+        None => Overrides::default(),
+    };
+    let cfg = match &store {
+        Some(s) if !overrides.is_empty() => {
+            let cfg = overrides.apply(&cfg, &Overrides::path_in(s.dir()))?;
+            tracing::info!(
+                "{}: settings set from the ground station applied",
+                Overrides::path_in(s.dir()).display()
+            );
+            cfg
+        }
+        _ => cfg,
+    };
     let signing = LinkSigning::from_settings(&cfg.link.signing)?.map(Arc::new);
     if signing.is_some() {
         tracing::info!(
@@ -214,7 +233,7 @@ pub async fn run_with_store(
         }
     };
     let (bridge, restored) = load_bridge(&cfg, saver.as_ref().map(|s| &s.store));
-    let mut core = LiveCore::with_bridge(&cfg, bridge);
+    let mut core = LiveCore::with_bridge(&cfg, bridge).with_overrides(overrides);
     let save_every = Duration::from_secs_f64(cfg.state.save_every_s);
     let mut save = tokio::time::interval_at(Instant::now() + save_every, save_every);
     save.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
@@ -255,6 +274,9 @@ pub async fn run_with_store(
                 }
             }
         }
+        if let Some(text) = core.take_unsaved_settings() {
+            save_settings(&mut core, saver.as_ref(), &text);
+        }
         for o in core.out.drain(..) {
             match out_tx.try_send(o) {
                 Ok(()) => {}
@@ -275,6 +297,19 @@ pub async fn run_with_store(
     }
     report_status(&core, &cfg, saver.as_ref(), &mut status_throttle);
     Ok(summary)
+}
+
+/// Keeps what the ground station set; a failure is told to it (the value
+/// holds until the restart).
+fn save_settings(core: &mut LiveCore, saver: Option<&Saver>, text: &str) {
+    let Some(saver) = saver else { return };
+    if let Err(e) = saver.store.save_overrides(text) {
+        tracing::warn!("cannot keep the settings set from the ground station: {e}");
+        core.bridge.tell(crate::core::notices::Notice::new(
+            crate::core::notices::Severity::Warning,
+            "settings not saved: state dir fails",
+        ));
+    }
 }
 
 fn report_status(core: &LiveCore, cfg: &Config, saver: Option<&Saver>, throttle: &mut Throttle) {

@@ -6,12 +6,14 @@ use mavlink::{MavHeader, Message};
 
 use super::signing::Verdict;
 use super::{LinkCounters, RunSummary, FAULT_REPORT_EVERY_S};
+use crate::config::overrides::{Applies, Overrides};
 use crate::config::{CompassSource, Config};
 use crate::core::bridge::{Bridge, Event, NoObserver, Observer, Outgoing};
 use crate::core::check::{self as setup, ParamReader, Vehicle};
 use crate::core::citizen::{self, RateMonitor, SourceSwitch, StreamRequests};
 use crate::core::notices::{Notice, Severity};
 use crate::core::output::Firmware;
+use crate::core::param_server::{Accepted, ParamServer};
 use crate::estimator::gps::GpsState;
 use crate::estimator::samples::CompassId;
 
@@ -81,6 +83,8 @@ pub struct LiveCore {
     /// once it has reported.
     params: Option<ParamReader>,
     checked: bool,
+    /// Our settings as MAVLink parameters.
+    settings: ParamServer,
 }
 
 impl LiveCore {
@@ -106,6 +110,50 @@ impl LiveCore {
             vehicle: None,
             params: None,
             checked: false,
+            settings: ParamServer::new(cfg.clone(), Overrides::default()),
+        }
+    }
+
+    /// With the overrides `cfg` was started with (already laid over it),
+    /// so a parameter set later keeps them.
+    pub fn with_overrides(mut self, overrides: Overrides) -> Self {
+        self.settings = ParamServer::new(self.cfg.clone(), overrides);
+        self
+    }
+
+    /// The overrides' file text after a parameter was set, once.
+    pub fn take_unsaved_settings(&mut self) -> Option<String> {
+        self.settings.take_unsaved()
+    }
+
+    fn on_setting(&mut self, a: Accepted) {
+        let name = a.setting.name;
+        match a.setting.applies {
+            Applies::Live => match a.setting.with(&self.cfg, a.value) {
+                Ok(cfg) => {
+                    self.cfg = cfg;
+                    self.bridge.reconfigure(&self.cfg);
+                    tracing::info!("{name} = {} ({}): applied", a.value, a.setting.key);
+                }
+                Err(e) => tracing::warn!("{name} = {}: kept for the next start: {e}", a.value),
+            },
+            Applies::AtStart => {
+                tracing::info!(
+                    "{name} = {} ({}): kept, it takes effect at the next start",
+                    a.value,
+                    a.setting.key
+                );
+                self.push(
+                    Notice::new(Severity::Info, format!("{name} applies at the next start"))
+                        .unprefixed_statustext(),
+                );
+            }
+        }
+        if self.cfg.state.dir.is_none() {
+            self.push(
+                Notice::new(Severity::Warning, format!("{name} not kept: no state dir"))
+                    .unprefixed_statustext(),
+            );
         }
     }
 
@@ -169,6 +217,16 @@ impl LiveCore {
         }
         self.bridge
             .handle(recv_us, header, msg, &mut self.out, &mut ev);
+        let mut answers = Vec::new();
+        let ours = (self.our_system_id(), self.cfg.output.component_id);
+        let firmware = self.bridge.firmware().unwrap_or(Firmware::ArduPilot);
+        let accepted = self.settings.on_message(msg, ours, firmware, &mut answers);
+        for m in answers {
+            self.push(m);
+        }
+        if let Some(a) = accepted {
+            self.on_setting(a);
+        }
         if !self.from_autopilot(header) {
             return;
         }

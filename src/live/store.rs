@@ -115,6 +115,22 @@ impl StateStore {
         self.dir.join(STATE_FILE)
     }
 
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Writes the overrides set from the ground station, atomically as
+    /// every save, beside the state.
+    ///
+    /// # Errors
+    /// Any step of the write fails; the old file is then intact.
+    pub fn save_overrides(&self, text: &str) -> Result<(), StateError> {
+        self.create_dir()?;
+        let path = crate::config::overrides::Overrides::path_in(&self.dir);
+        write_atomic(&path, text.as_bytes(), &*self.writer)
+            .map_err(|source| StateError::Io { path, source })
+    }
+
     /// Removes the temporary files of saves that a crash (`kill -9`, a
     /// power cut) interrupted, so they do not pile up in the directory;
     /// returns how many. Best effort: one that cannot be removed is left.

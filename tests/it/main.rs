@@ -10,6 +10,7 @@ mod closed_loop;
 mod common;
 mod disk_faults;
 mod fuzz_regressions;
+mod gcs_params;
 mod gsf;
 mod harness;
 mod imu;

@@ -445,6 +445,18 @@ impl Bridge {
         }
     }
 
+    /// Takes the settings that may change while running (a parameter set
+    /// from the ground station): the output's, but for our component id,
+    /// and readiness's thresholds. The model and what is read stay.
+    pub fn reconfigure(&mut self, cfg: &Config) {
+        let component_id = self.cfg.output.component_id;
+        self.cfg.output = cfg.output.clone();
+        self.cfg.output.component_id = component_id;
+        self.fusion.set_tau_s(cfg.output.fusion_tau_s);
+        self.cfg.readiness = cfg.readiness.clone();
+        self.readiness = self.readiness.clone().reconfigured(&cfg.readiness);
+    }
+
     /// Queues a notice for the ground station (e.g. a setup finding).
     pub fn tell(&mut self, notice: Notice) {
         self.narrator.tell(self.clock.now_s(), notice);

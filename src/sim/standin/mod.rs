@@ -56,6 +56,11 @@ pub struct StandinOptions {
     /// again every `arm_retry_s` until it does.
     pub arm_after_s: Option<f64>,
     pub arm_retry_s: f64,
+    /// A ground station listening here (as SITL's `--out`): it gets the
+    /// autopilot's telemetry and what the bridge broadcasts, and what it
+    /// sends reaches the bridge unless it is for the autopilot alone, as
+    /// ArduPilot routes between its ports.
+    pub gcs: Option<SocketAddr>,
 }
 
 /// A second peer that sends, from its own socket, a poisoned copy of every
@@ -88,6 +93,7 @@ impl Default for StandinOptions {
             spoofer: None,
             arm_after_s: None,
             arm_retry_s: 10.0,
+            gcs: None,
         }
     }
 }
@@ -144,6 +150,10 @@ pub struct StandinReport {
     /// model's state at the end.
     pub arming: Vec<(f64, bool)>,
     pub autopilot: Option<Ekf3Status>,
+    /// Packets routed from the ground station to the bridge, and from the
+    /// bridge to the ground station.
+    pub routed_to_bridge: u64,
+    pub routed_to_gcs: u64,
     /// The autopilot's own yaw in the first and the last 60 s of each outage.
     pub autopilot_outage_first_60_s: ErrorStats,
     pub autopilot_outage_last_60_s: ErrorStats,
@@ -245,6 +255,31 @@ async fn run_against(
     Ok((report?, summary))
 }
 
+/// The ground station's port of the stand-in.
+pub(crate) struct GcsPort {
+    socket: UdpSocket,
+    to: SocketAddr,
+}
+
+impl GcsPort {
+    pub(super) async fn send(&self, bytes: &[u8]) {
+        // A ground station that is not listening loses packets, not the run.
+        let _ = self.socket.send_to(bytes, self.to).await;
+    }
+}
+
+/// The next datagram from the ground station (its length); never, without one.
+async fn recv_gcs(gcs: Option<&GcsPort>, buf: &mut [u8]) -> std::io::Result<usize> {
+    match gcs {
+        Some(g) => {
+            let (n, from) = g.socket.recv_from(buf).await?;
+            // Only the ground station's own address is a ground station.
+            Ok(if from == g.to { n } else { 0 })
+        }
+        None => std::future::pending().await,
+    }
+}
+
 pub struct Standin {
     socket: UdpSocket,
     records: Vec<(u64, Frame)>,
@@ -305,12 +340,29 @@ impl Standin {
             None => None,
         };
         st.spoofer = spoofer;
+        let gcs = match opts.gcs {
+            Some(to) => {
+                let any = if to.ip().is_loopback() {
+                    "127.0.0.1:0"
+                } else {
+                    "0.0.0.0:0"
+                };
+                Some(GcsPort {
+                    socket: UdpSocket::bind(any).await?,
+                    to,
+                })
+            }
+            None => None,
+        };
+        let gcs = gcs.as_ref();
         let mut buf = [0u8; 2048];
+        let mut gcs_buf = [0u8; 2048];
         let peer = match tokio::time::timeout(opts.wait_for_bridge, self.socket.recv_from(&mut buf))
             .await
         {
             Ok(Ok((n, peer))) => {
-                st.on_datagram(&buf[..n], &self.socket, peer, opts).await;
+                st.on_datagram(&buf[..n], &self.socket, peer, gcs, opts)
+                    .await;
                 peer
             }
             Ok(Err(e)) => return Err(e),
@@ -348,7 +400,11 @@ impl Standin {
                 st.log_s = log_s;
                 st.maybe_arm(opts);
                 st.on_played(t, &frame);
-                self.socket.send_to(&st.wire(&frame), peer).await?;
+                let wire = st.wire(&frame);
+                self.socket.send_to(&wire, peer).await?;
+                if let Some(g) = gcs {
+                    g.send(&wire).await;
+                }
                 st.spoof(&frame, peer).await?;
                 if opts.garbage_every.is_some_and(|n| n > 0 && i % n == 0) {
                     self.socket.send_to(&garbage(i as u64), peer).await?;
@@ -360,7 +416,10 @@ impl Standin {
                 _ = tokio::time::sleep_until(due) => {}
                 r = self.socket.recv_from(&mut buf) => {
                     let (n, from) = r?;
-                    st.on_datagram(&buf[..n], &self.socket, from, opts).await;
+                    st.on_datagram(&buf[..n], &self.socket, from, gcs, opts).await;
+                }
+                r = recv_gcs(gcs, &mut gcs_buf) => {
+                    st.from_gcs(&gcs_buf[..r?], &self.socket, peer).await;
                 }
             }
         };
@@ -369,7 +428,10 @@ impl Standin {
                 _ = tokio::time::sleep_until(end) => break,
                 r = self.socket.recv_from(&mut buf) => {
                     let (n, from) = r?;
-                    st.on_datagram(&buf[..n], &self.socket, from, opts).await;
+                    st.on_datagram(&buf[..n], &self.socket, from, gcs, opts).await;
+                }
+                r = recv_gcs(gcs, &mut gcs_buf) => {
+                    st.from_gcs(&gcs_buf[..r?], &self.socket, peer).await;
                 }
             }
         }

@@ -8,11 +8,11 @@
 use std::net::SocketAddr;
 
 use mavlink::dialects::ardupilotmega::{MavCmd, MavMessage, MavResult, COMMAND_ACK_DATA};
-use mavlink::MavHeader;
+use mavlink::{MavHeader, Message};
 use tokio::net::UdpSocket;
 
 use super::packets::{encode, packet_len, poisoned, signature_verifies, SpoofPeer};
-use super::{Heading, StandinOptions, StandinReport};
+use super::{GcsPort, Heading, StandinOptions, StandinReport};
 use crate::estimator::{angle, heading};
 use crate::live::signing::LinkSigning;
 use crate::sim::Simulator;
@@ -34,6 +34,8 @@ pub(super) struct State {
     pub(super) log_s: f64,
     /// The autopilot's ids, from the log's first HEARTBEAT.
     pub(super) autopilot: Option<(u8, u8)>,
+    /// The ground station's system id, from its packets.
+    pub(super) gcs_system: Option<u8>,
     pub(super) last_attitude: Option<(f64, f64)>,
     /// (boot s of the ATTITUDE before it, yaw, roll, pitch) per SIMSTATE.
     pub(super) truth: Vec<(f64, f64)>,
@@ -161,41 +163,94 @@ impl State {
             _ => {}
         }
     }
+}
 
+/// The packets of a datagram (it may hold several); the tlog decoder frames
+/// them once each is given a record timestamp.
+fn frames(bytes: &[u8]) -> Vec<Frame> {
+    let mut d = TlogDecoder::new();
+    let mut framed = Vec::with_capacity(bytes.len() + 8);
+    let mut rest = bytes;
+    while !rest.is_empty() {
+        let n = packet_len(rest).unwrap_or(rest.len()).min(rest.len());
+        framed.extend_from_slice(&crate::tlog::MIN_TIME_USEC.to_be_bytes());
+        framed.extend_from_slice(&rest[..n]);
+        rest = &rest[n..];
+    }
+    d.push(&framed);
+    d.finish();
+    let mut out = Vec::new();
+    while let Some(r) = d.next_record() {
+        out.push(r.frame);
+    }
+    out
+}
+
+impl State {
     pub(super) async fn on_datagram(
         &mut self,
         bytes: &[u8],
         socket: &UdpSocket,
         from: SocketAddr,
+        gcs: Option<&GcsPort>,
         opts: &StandinOptions,
     ) {
-        // A datagram may hold several packets; the tlog decoder frames them
-        // once each is given a record timestamp.
-        let mut d = TlogDecoder::new();
-        let mut framed = Vec::with_capacity(bytes.len() + 8);
-        let mut rest = bytes;
-        while !rest.is_empty() {
-            let n = packet_len(rest).unwrap_or(rest.len()).min(rest.len());
-            framed.extend_from_slice(&crate::tlog::MIN_TIME_USEC.to_be_bytes());
-            framed.extend_from_slice(&rest[..n]);
-            rest = &rest[n..];
+        for frame in frames(bytes) {
+            self.on_frame(frame, socket, from, gcs, opts).await;
         }
-        d.push(&framed);
-        d.finish();
-        while let Some(r) = d.next_record() {
-            if let Some(key) = &self.key {
-                if signature_verifies(key, r.frame.as_bytes()) {
-                    self.report.signed_ok += 1;
-                } else {
-                    self.report.not_signed_ok += 1;
-                }
+    }
+
+    async fn on_frame(
+        &mut self,
+        frame: Frame,
+        socket: &UdpSocket,
+        from: SocketAddr,
+        gcs: Option<&GcsPort>,
+        opts: &StandinOptions,
+    ) {
+        if let Some(key) = &self.key {
+            if signature_verifies(key, frame.as_bytes()) {
+                self.report.signed_ok += 1;
+            } else {
+                self.report.not_signed_ok += 1;
             }
-            match r.frame.parse() {
-                Ok(msg) => {
-                    self.on_reply(r.frame.header(), msg, socket, from, opts)
-                        .await
-                }
-                Err(_) => self.report.undecodable += 1,
+        }
+        let Ok(msg) = frame.parse() else {
+            self.report.undecodable += 1;
+            return;
+        };
+        if let Some(g) = gcs {
+            // What has no target, or targets the ground station's system.
+            let to_gcs = match msg.target_system_id() {
+                None | Some(0) => true,
+                Some(s) => Some(s) == self.gcs_system,
+            };
+            if to_gcs {
+                g.send(frame.as_bytes()).await;
+                self.report.routed_to_gcs += 1;
+            }
+        }
+        self.on_reply(frame.header(), msg, socket, from, opts).await;
+    }
+
+    /// A datagram from the ground station: what is not for the autopilot
+    /// alone goes on to the bridge, as sent.
+    pub(super) async fn from_gcs(&mut self, bytes: &[u8], socket: &UdpSocket, bridge: SocketAddr) {
+        for frame in frames(bytes) {
+            let Ok(msg) = frame.parse() else { continue };
+            self.gcs_system = Some(frame.header().system_id as u8);
+            let for_autopilot_alone = match (
+                self.autopilot,
+                msg.target_system_id(),
+                msg.target_component_id(),
+            ) {
+                (Some((s, c)), Some(ts), Some(tc)) => ts == s && tc == c,
+                _ => false,
+            };
+            if !for_autopilot_alone {
+                // A lost packet is what the ground station's retries are for.
+                let _ = socket.send_to(frame.as_bytes(), bridge).await;
+                self.report.routed_to_bridge += 1;
             }
         }
     }
