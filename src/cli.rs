@@ -31,7 +31,16 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Replays a bundled simulated car loop with a GPS outage and prints the summary.
-    Demo,
+    Demo {
+        /// A ground station listening on HOST:PORT (as SITL's `--out`) gets the
+        /// autopilot's telemetry and magbridge's messages, and may set magbridge's
+        /// parameters through the autopilot.
+        #[arg(long, value_name = "HOST:PORT")]
+        gcs: Option<std::net::SocketAddr>,
+        /// State directory for the bridge (parameters set from the ground station are kept there).
+        #[arg(long)]
+        state_dir: Option<PathBuf>,
+    },
     /// Runs the live bridge on a MAVLink link to the autopilot until SIGINT or SIGTERM.
     Run {
         #[arg(long)]
@@ -182,7 +191,7 @@ pub const DEMO_ARM_AFTER_S: f64 = 30.0;
 /// The demo: the simulator plays an ArduPilot rover over loopback UDP, the
 /// real live bridge (`live::run`) talks to it, and what the bridge sends
 /// reaches the simulator's EKF3-like autopilot, whose ATTITUDE is scored.
-fn demo() -> anyhow::Result<()> {
+fn demo(gcs: Option<std::net::SocketAddr>, state_dir: Option<PathBuf>) -> anyhow::Result<()> {
     let opts = SimOptions {
         scenario: Scenario::CarLoop,
         seconds: None,
@@ -194,6 +203,7 @@ fn demo() -> anyhow::Result<()> {
     let simulator = sim::Simulator::new(&opts).map_err(|e| anyhow!("simulator: {e}"))?;
     let mut cfg = Config::embedded();
     cfg.output.switch_source_set = true;
+    cfg.state.dir = state_dir;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -202,6 +212,7 @@ fn demo() -> anyhow::Result<()> {
     let sopts = crate::sim::standin::StandinOptions {
         speed: DEMO_SPEED,
         arm_after_s: Some(DEMO_ARM_AFTER_S),
+        gcs,
         ..Default::default()
     };
     let (report, summary) = rt.block_on(crate::sim::standin::play_sim_to_run(
@@ -214,7 +225,13 @@ fn demo() -> anyhow::Result<()> {
                  an EKF3-like autopilot) plays over UDP {addr} at {DEMO_SPEED}× real time; \
                  `magbridge run` talks to it\n",
                 DEMO_OUTAGE.0, DEMO_OUTAGE.1
-            )
+            );
+            if let Some(g) = gcs {
+                println!(
+                    "  a ground station on {g} gets the telemetry; magbridge is component 197 \
+                     (its MB_* parameters)\n"
+                );
+            }
         },
     ))?;
     print!("{}", demo_summary(&report, &summary));
@@ -379,7 +396,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
 fn run_other(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Check { .. } => Ok(()),
-        Command::Demo => demo(),
+        Command::Demo { gcs, state_dir } => demo(gcs, state_dir),
         Command::Run {
             config,
             connect,

@@ -35,15 +35,17 @@
 //!   - [`estimator::config_check`]: the value checks' error (`key = value: must be ...`).
 //!   - [`estimator::rng`]: seedable PRNGs (SplitMix64; xoshiro256** streams for the
 //!     simulator).
-//! - [`config`]: the TOML configuration; composes the sections the modules own.
+//! - [`config`]: the TOML configuration; composes the sections the modules own;
+//!   [`config::overrides`] (the `MB_*` settings and what the ground station set).
 //! - [`core`]: the sans-I/O session: [`core::telemetry`] (MAVLink to samples, the boot
 //!   clock), [`core::bridge`] (message in, messages out), [`core::output`] (what to
 //!   send when: heading, keep-alive, the covariance per autopilot), [`core::notices`]
 //!   (STATUSTEXT and NAMED_VALUE_FLOAT for the ground station), [`core::following`]
 //!   (whether the autopilot's yaw follows ours), [`core::check`] (the parameters that
 //!   decide whether our heading is used, read and judged), [`core::citizen`]
-//!   (heartbeat, stream requests, source-set switch), [`core::state`] (the saved
-//!   state's type and JSON).
+//!   (heartbeat, stream requests, source-set switch), [`core::param_server`] (the
+//!   parameter protocol for our settings), [`core::state`] (the saved state's type and
+//!   JSON).
 //! - [`live`]: the live bridge (`magbridge run`) on tokio: links, reconnects, signals;
 //!   [`live::check`] (`magbridge check` over the link), [`live::store`] (the state file
 //!   and the one atomic writer), [`live::signing`] (MAVLink 2 signing).

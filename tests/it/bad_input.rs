@@ -82,6 +82,27 @@ fn config_value_out_of_range_names_file_key_and_range() {
 }
 
 #[test]
+fn overrides_out_of_range_stop_run_naming_the_file_key_and_range() {
+    let d = tempfile::tempdir().unwrap();
+    std::fs::write(
+        d.path().join("overrides.toml"),
+        "[output]\nrate_hz = 500.0\n",
+    )
+    .unwrap();
+    let o = magbridge(&[
+        "run",
+        "--connect",
+        "udpout:127.0.0.1:9",
+        "--state-dir",
+        d.path().to_str().unwrap(),
+    ]);
+    assert_exit2_naming(
+        &o,
+        "overrides.toml: output.rate_hz = 500: must be between 1 and 50",
+    );
+}
+
+#[test]
 fn config_that_does_not_parse() {
     let d = tempfile::tempdir().unwrap();
     let cfg = d.path().join("broken.toml");
