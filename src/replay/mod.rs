@@ -54,6 +54,24 @@ pub enum ReplayError {
     Write { path: PathBuf, source: io::Error },
 }
 
+/// Plays records (UNIX µs, packet) through `bridge`: every packet the
+/// dialect decodes, at its record time, the events to `obs`; what the
+/// bridge would send is dropped. The loop every test, bench and tool that
+/// only watches the core shares.
+pub fn play(
+    bridge: &mut Bridge,
+    records: impl IntoIterator<Item = (u64, crate::tlog::Frame)>,
+    obs: &mut dyn Observer,
+) {
+    let mut out = Vec::new();
+    for (t_us, frame) in records {
+        if let Ok(msg) = frame.parse() {
+            bridge.handle(t_us, &frame.header(), &msg, &mut out, obs);
+            out.clear();
+        }
+    }
+}
+
 /// Parses `START:END` (seconds from the log's first record).
 ///
 /// # Errors

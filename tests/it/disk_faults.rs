@@ -234,12 +234,7 @@ fn has_temp(dir: &Path) -> bool {
 fn trained_state(dir: &Path) {
     let cfg = Config::embedded();
     let mut b = Bridge::new(&cfg);
-    let mut out = Vec::new();
-    for (t, f) in simulated(150.0, Vec::new()) {
-        if let Ok(msg) = f.parse() {
-            b.handle(t, &f.header(), &msg, &mut out, &mut NoObserver);
-        }
-    }
+    magbridge::replay::play(&mut b, simulated(150.0, Vec::new()), &mut NoObserver);
     assert!(b.readiness().is_ok());
     StateStore::open(dir).unwrap().save(&b.snapshot()).unwrap();
 }

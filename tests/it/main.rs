@@ -11,6 +11,7 @@ mod common;
 mod disk_faults;
 mod fuzz_regressions;
 mod gcs_params;
+mod golden;
 mod gsf;
 mod harness;
 mod imu;

@@ -72,19 +72,11 @@ fn field_calibration_recovers_the_simulators_hard_and_soft_iron() {
     let truth = simulate(&opts, &mut w).unwrap();
     let bytes = w.finish().unwrap();
     let mut bridge = Bridge::new(&config("field"));
-    let mut out = Vec::new();
-    for rec in TlogReader::new(&bytes[..]) {
-        let rec = rec.unwrap();
-        let Ok(msg) = rec.frame.parse() else { continue };
-        bridge.handle(
-            rec.time_usec,
-            &rec.frame.header(),
-            &msg,
-            &mut out,
-            &mut NoObserver,
-        );
-        out.clear();
-    }
+    let records = TlogReader::new(&bytes[..]).map(|r| {
+        let r = r.unwrap();
+        (r.time_usec, r.frame)
+    });
+    magbridge::replay::play(&mut bridge, records, &mut NoObserver);
     let cal = bridge.calibration().unwrap();
     let s = Matrix3::from_fn(|r, c| cal.soft_iron[r][c]);
     let s_true = Matrix3::from_fn(|r, c| truth.soft_iron[r][c]);

@@ -59,12 +59,7 @@ impl Observer for Sent {
 
 fn feed(b: &mut Bridge, records: &[(u64, Frame)]) -> Sent {
     let mut sent = Sent::default();
-    let mut out = Vec::new();
-    for (t, f) in records {
-        if let Ok(msg) = f.parse() {
-            b.handle(*t, &f.header(), &msg, &mut out, &mut sent);
-        }
-    }
+    magbridge::replay::play(b, records.iter().cloned(), &mut sent);
     sent
 }
 
