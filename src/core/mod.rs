@@ -11,5 +11,6 @@ pub mod following;
 pub mod notices;
 pub mod output;
 pub mod param_server;
+pub mod session;
 pub mod state;
 pub mod telemetry;

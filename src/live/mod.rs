@@ -13,7 +13,6 @@ pub mod store;
 
 mod link;
 mod saver;
-mod session;
 
 use std::future::Future;
 use std::sync::Arc;
@@ -32,9 +31,11 @@ use saver::{Saver, Throttle};
 use signing::{LinkSigning, SigningError};
 use store::StateStore;
 
+pub use crate::core::session::{
+    LinkCounters, LinkState, LiveCore, RunSummary, Status, FAULT_REPORT_EVERY_S,
+};
 pub(crate) use link::{connect, Conn};
 pub use saver::load_bridge;
-pub use session::{LinkState, LiveCore, Status};
 
 /// What `run` could not start with.
 #[derive(Debug, thiserror::Error)]
@@ -53,45 +54,6 @@ pub enum LiveError {
     Signing(#[from] SigningError),
     #[error(transparent)]
     Overrides(#[from] crate::config::ConfigLoadError),
-}
-
-/// What a run did, for the demo and the tests.
-#[derive(Debug, Clone, Default, serde::Serialize)]
-pub struct RunSummary {
-    pub counters: crate::core::bridge::Counters,
-    pub link: LinkCounters,
-    /// Source sets commanded: (wall s since start, set, acknowledged).
-    pub source_sets: Vec<(f64, u8, bool)>,
-    pub training_samples: u64,
-    pub ready: bool,
-    pub innovation_rms_deg: Option<f64>,
-    /// The bridge went on from a saved state.
-    pub restored: bool,
-    /// States saved to `state.dir` (periodic and at shutdown).
-    pub saves: u64,
-    /// Saves that failed, and how many times that was reported (at most once a minute).
-    pub failed_saves: u64,
-    pub save_fault_reports: u64,
-}
-
-/// What happened on the link.
-#[derive(Debug, Clone, Default, serde::Serialize)]
-pub struct LinkCounters {
-    pub received: u64,
-    /// Packets the crate framed but could not decode (unknown id, bad enum), skipped.
-    pub malformed: u64,
-    pub heartbeats_sent: u64,
-    pub commands_sent: u64,
-    /// Messages dropped because the link could not take them fast enough.
-    pub dropped_out: u64,
-    pub reconnects: u64,
-    /// Times the autopilot went silent for `link.timeout_s`.
-    pub silences: u64,
-    /// Packets dropped unread because they were not signed (`link.signing.require`).
-    pub unsigned_dropped: u64,
-    /// Packets dropped unread because their signature did not verify (another
-    /// key, or a timestamp already seen: a replay).
-    pub bad_signature_dropped: u64,
 }
 
 /// Wall clock: UNIX µs at the start plus tokio's monotonic time since, so that
@@ -122,10 +84,6 @@ impl Clock {
         self.start.elapsed().as_secs_f64()
     }
 }
-
-/// A fault that persists (packets failing the signature check, a state dir
-/// that cannot be written) is reported at most this often, seconds.
-pub const FAULT_REPORT_EVERY_S: f64 = 60.0;
 
 /// How often the link timeout, command retries and rates are looked at.
 const TICK: Duration = Duration::from_millis(100);

@@ -70,16 +70,7 @@ pub fn load_key(path: &Path) -> Result<[u8; 32], SigningError> {
     })
 }
 
-/// What happens to a packet that arrived.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Verdict {
-    /// Signed with our key, or unsigned while signing is not required.
-    Accept,
-    /// Unsigned (MAVLink 1, or 2 without a signature) while signing is required.
-    Unsigned,
-    /// Signed, but not with our key, or with a timestamp already seen (a replay).
-    BadSignature,
-}
+pub use crate::core::session::Verdict;
 
 /// Signing on one link: one [`SigningData`] for both directions, as the
 /// crate's own connections keep it (its timestamp only moves forwards).

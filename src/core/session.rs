@@ -4,8 +4,6 @@
 use mavlink::dialects::ardupilotmega::{MavCmd, MavMessage};
 use mavlink::{MavHeader, Message};
 
-use super::signing::Verdict;
-use super::{LinkCounters, RunSummary, FAULT_REPORT_EVERY_S};
 use crate::config::overrides::{Applies, Overrides};
 use crate::config::{CompassSource, Config};
 use crate::core::bridge::{Bridge, Event, NoObserver, Observer, Outgoing};
@@ -38,6 +36,60 @@ impl LinkState {
             LinkState::Down => "reconnecting",
         }
     }
+}
+
+/// A fault that persists (packets failing the signature check, a state dir
+/// that cannot be written) is reported at most this often, seconds.
+pub const FAULT_REPORT_EVERY_S: f64 = 60.0;
+
+/// What a run did, for the demo and the tests.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct RunSummary {
+    pub counters: crate::core::bridge::Counters,
+    pub link: LinkCounters,
+    /// Source sets commanded: (wall s since start, set, acknowledged).
+    pub source_sets: Vec<(f64, u8, bool)>,
+    pub training_samples: u64,
+    pub ready: bool,
+    pub innovation_rms_deg: Option<f64>,
+    /// The bridge went on from a saved state.
+    pub restored: bool,
+    /// States saved to `state.dir` (periodic and at shutdown).
+    pub saves: u64,
+    /// Saves that failed, and how many times that was reported (at most once a minute).
+    pub failed_saves: u64,
+    pub save_fault_reports: u64,
+}
+
+/// What happened on the link.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct LinkCounters {
+    pub received: u64,
+    /// Packets the crate framed but could not decode (unknown id, bad enum), skipped.
+    pub malformed: u64,
+    pub heartbeats_sent: u64,
+    pub commands_sent: u64,
+    /// Messages dropped because the link could not take them fast enough.
+    pub dropped_out: u64,
+    pub reconnects: u64,
+    /// Times the autopilot went silent for `link.timeout_s`.
+    pub silences: u64,
+    /// Packets dropped unread because they were not signed (`link.signing.require`).
+    pub unsigned_dropped: u64,
+    /// Packets dropped unread because their signature did not verify (another
+    /// key, or a timestamp already seen: a replay).
+    pub bad_signature_dropped: u64,
+}
+
+/// What happens to a packet that arrived (the link's signature check).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verdict {
+    /// Signed with our key, or unsigned while signing is not required.
+    Accept,
+    /// Unsigned (MAVLink 1, or 2 without a signature) while signing is required.
+    Unsigned,
+    /// Signed, but not with our key, or with a timestamp already seen (a replay).
+    BadSignature,
 }
 
 /// Keeps the core's GPS and sent events for the link logic.
