@@ -4,7 +4,7 @@
 //!
 //! # Layout
 //! Each layer imports only the ones below it: `cli` → `live` / `replay` / `sim`
-//! → `core` → `config` → `estimator`; `tlog` sits beside `core`.
+//! → `core` → `config` → `estimator`; `tlog` and `binlog` sit beside `core`.
 //! - [`estimator`]: pure, no MAVLink, tokio or files: typed samples in, a heading and
 //!   its variance out.
 //!   - [`estimator::samples`]: the typed samples (magnetometer, attitude, GPS, position).
@@ -51,10 +51,14 @@
 //!   (every log with every model, one table), [`replay::report`], [`replay::plot`].
 //! - [`tlog`]: `.tlog` records: frames, a resynchronising sans-I/O decoder, reader,
 //!   writer; [`tlog::distort`] adds hard- and soft-iron errors to a log.
+//! - [`binlog`]: ArduPilot onboard logs (DataFlash `.bin`) read with the
+//!   `ardupilot-binlog` crate behind a guard, as the MAVLink messages replay feeds
+//!   the core; [`binlog::writer`] writes them for the simulator.
 //! - [`sim`]: the simulator that writes ArduPilot-like logs with SIMSTATE truth;
 //!   [`sim::standin`]: a stand-in autopilot over UDP (can sign, can bring a spoofer).
 //! - [`cli`]: the command line.
 
+pub mod binlog;
 pub mod cli;
 pub mod config;
 pub mod core;
