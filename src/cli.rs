@@ -78,7 +78,8 @@ pub enum Command {
         #[arg(long, value_name = "DIR")]
         save_state: Option<PathBuf>,
     },
-    /// Writes a simulated ArduPilot-like telemetry log with SIMSTATE truth.
+    /// Writes a simulated ArduPilot-like telemetry log with SIMSTATE truth
+    /// (or, with `--format bin`, an onboard log with SIM truth).
     Simulate {
         #[arg(long)]
         scenario: Scenario,
@@ -107,6 +108,9 @@ pub enum Command {
         /// (e.g. 4.5e-4), instead of SITL's drift.
         #[arg(long, value_name = "RAD_S_SQRT_S")]
         gyro_walk: Option<f64>,
+        /// `tlog` (telemetry, MAVLink) or `bin` (ArduPilot's onboard DataFlash log).
+        #[arg(long, value_enum, default_value_t = LogFormat::Tlog)]
+        format: LogFormat,
         #[arg(long)]
         out: PathBuf,
     },
@@ -155,6 +159,13 @@ pub enum Command {
         #[arg(long)]
         assume_uncalibrated: bool,
     },
+}
+
+/// What `simulate` writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    Tlog,
+    Bin,
 }
 
 fn parse_share(s: &str) -> Result<f64, String> {
@@ -331,12 +342,25 @@ fn demo_summary(r: &crate::sim::standin::StandinReport, s: &crate::live::RunSumm
     o
 }
 
-fn simulate(opts: &SimOptions, out: &Path) -> anyhow::Result<sim::SimSummary> {
-    let tmp = out.with_extension("tlog.partial");
+fn simulate(opts: &SimOptions, format: LogFormat, out: &Path) -> anyhow::Result<sim::SimSummary> {
+    let tmp = out.with_extension(match format {
+        LogFormat::Tlog => "tlog.partial",
+        LogFormat::Bin => "bin.partial",
+    });
     let file = File::create(&tmp).with_context(|| tmp.display().to_string())?;
-    let mut w = TlogWriter::new(BufWriter::new(file));
-    let summary = sim::simulate(opts, &mut w).map_err(|e| anyhow!("{}: {e}", out.display()))?;
-    w.finish()
+    let sim_err = |e: sim::SimError| anyhow!("{}: {e}", out.display());
+    let (summary, written) = match format {
+        LogFormat::Tlog => {
+            let mut w = TlogWriter::new(BufWriter::new(file));
+            let summary = sim::simulate(opts, &mut w).map_err(sim_err)?;
+            (summary, w.finish())
+        }
+        LogFormat::Bin => {
+            let (summary, w) = sim::simulate_bin(opts, BufWriter::new(file)).map_err(sim_err)?;
+            (summary, Ok(w))
+        }
+    };
+    written
         .and_then(|f| f.into_inner().map_err(|e| e.into_error()))
         .and_then(|f| f.sync_all())
         .with_context(|| tmp.display().to_string())?;
@@ -441,6 +465,7 @@ fn run_other(cli: Cli) -> anyhow::Result<()> {
             mag_rate_hz,
             mag_delay_ms,
             gyro_walk,
+            format,
             out,
         } => {
             let opts = SimOptions {
@@ -457,7 +482,7 @@ fn run_other(cli: Cli) -> anyhow::Result<()> {
                     rad_s_sqrt_s,
                 }),
             };
-            let s = simulate(&opts, &out)?;
+            let s = simulate(&opts, format, &out)?;
             println!("{}: {}", out.display(), serde_json::to_string(&s)?);
             Ok(())
         }

@@ -367,6 +367,31 @@ pub fn simulate<W: Write>(
     run(opts, false, out)
 }
 
+/// [`simulate`], written as an ArduPilot onboard log (DataFlash `.bin`)
+/// instead: the same run, each message as the records ArduPilot logs for it
+/// ([`crate::binlog::BinWriter`]). The summary's `records` and `bytes` are
+/// the .bin's.
+///
+/// # Errors
+/// As [`simulate`].
+pub fn simulate_bin<W: Write>(opts: &SimOptions, out: W) -> Result<(SimSummary, W), SimError> {
+    let mut sim = Simulator::build(opts, false)?;
+    let mut w = crate::binlog::BinWriter::new(out, sim.unix_minus_boot_us());
+    let mut batch = Vec::new();
+    while sim.step(&mut batch) {
+        for (t, frame) in batch.drain(..) {
+            // The simulator's own frames always parse.
+            if let Ok(msg) = frame.parse() {
+                w.write_message(t, &msg)?;
+            }
+        }
+    }
+    let mut summary = sim.summary();
+    summary.records = w.records();
+    summary.bytes = w.bytes();
+    Ok((summary, w.finish()?))
+}
+
 fn validate(opts: &SimOptions) -> Result<f64, SimError> {
     let seconds = opts
         .seconds

@@ -281,6 +281,12 @@ impl Simulator {
         self.start_us
     }
 
+    /// UNIX µs minus autopilot uptime µs: the same for every record (a
+    /// record's transport jitter aside).
+    pub fn unix_minus_boot_us(&self) -> i64 {
+        i64::try_from(self.start_us).unwrap_or(i64::MAX) - i64::try_from(self.boot0_us).unwrap_or(0)
+    }
+
     /// The EKF3 model's state; `None` with the simple autopilot.
     pub fn autopilot_status(&self) -> Option<Ekf3Status> {
         self.autopilot.as_ref().map(|a| a.ekf.status())
