@@ -1,8 +1,9 @@
-//! Replay: a recorded tlog through the bridge core, measured against truth.
+//! Replay: a recorded log through the bridge core, measured against truth.
 //!
-//! The core is the live bridge's; this module only reads the log, writes
-//! what would have been sent, and evaluates (truth is SIMSTATE where the log
-//! has it, else ATTITUDE yaw).
+//! The core is the live bridge's; this module only reads the log (a tlog, or
+//! an onboard `.bin` as the MAVLink messages [`crate::binlog`] makes of it),
+//! writes what would have been sent, and evaluates (truth is SIMSTATE, or a
+//! .bin's SIM, where the log has it, else ATTITUDE yaw).
 
 pub mod evaluate;
 pub mod plot;
@@ -13,7 +14,10 @@ use std::fs::File;
 use std::io::{self, BufWriter, IsTerminal, Read, Write};
 use std::path::{Path, PathBuf};
 
-use mavlink::{MavlinkVersion, Message};
+use mavlink::dialects::ardupilotmega::MavMessage;
+use mavlink::{MavHeader, MavlinkVersion, Message};
+
+use crate::binlog::{self, BinReader};
 
 use crate::config::Config;
 use crate::core::bridge::{Bridge, Event, Observer, Outgoing};
@@ -24,7 +28,7 @@ use crate::replay::plot::{PlotData, PlotPoint};
 use crate::replay::report::{
     ErrorStats, HeadingErrors, OutageReport, Report, SentErrors, TrainOutage,
 };
-use crate::tlog::{TlogReader, TlogWriter};
+use crate::tlog::{TlogReader, TlogStats, TlogWriter};
 
 /// SIMSTATE's message id (ArduPilot dialect).
 const SIMSTATE_ID: u32 = 164;
@@ -44,10 +48,15 @@ pub struct ReplayOptions {
 pub enum ReplayError {
     #[error("{path}: {source}")]
     Open { path: PathBuf, source: io::Error },
-    #[error("{path}: is a directory, expected a .tlog file")]
+    #[error("{path}: is a directory, expected a .tlog or .bin file")]
     IsDirectory { path: PathBuf },
     #[error("{path}: no MAVLink packet found ({bytes} bytes read): not a telemetry log (.tlog)")]
     NoPackets { path: PathBuf, bytes: u64 },
+    #[error(
+        "{path}: no DataFlash record found ({bytes} bytes read): not an ArduPilot onboard log (.bin), \
+         which starts with the bytes A3 95"
+    )]
+    NoDataflash { path: PathBuf, bytes: u64 },
     #[error("{path}: read failed: {source}")]
     Read { path: PathBuf, source: io::Error },
     #[error("{path}: write failed: {source}")]
@@ -100,6 +109,96 @@ fn open_log(path: &Path) -> Result<File, ReplayError> {
         path: path.to_owned(),
         source,
     })
+}
+
+/// Whether the file is a DataFlash log, by its first bytes (a tlog starts
+/// with a timestamp that can never begin with them).
+fn is_dataflash(path: &Path) -> Result<bool, ReplayError> {
+    let mut head = [0u8; 2];
+    let mut f = open_log(path)?;
+    let mut n = 0;
+    while n < head.len() {
+        match f.read(&mut head[n..]) {
+            Ok(0) => break,
+            Ok(k) => n += k,
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+            Err(source) => {
+                return Err(ReplayError::Read {
+                    path: path.to_owned(),
+                    source,
+                })
+            }
+        }
+    }
+    Ok(binlog::is_dataflash(&head[..n]))
+}
+
+/// Named `.bin`: what its error should say when nothing in it can be read.
+fn named_bin(path: &Path) -> bool {
+    path.extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("bin"))
+}
+
+/// The records of a log, whichever its format: one loop replays both.
+enum Source {
+    Tlog(TlogReader<Counting<File>>),
+    Bin(Box<BinReader<io::BufReader<File>>>),
+}
+
+impl Source {
+    /// Opens `path`, and says whether its truth is SIMSTATE (a .bin's SIM).
+    fn open(path: &Path) -> Result<(Source, bool), ReplayError> {
+        let read_err = |source| ReplayError::Read {
+            path: path.to_owned(),
+            source,
+        };
+        if is_dataflash(path)? {
+            let survey = binlog::survey(io::BufReader::new(open_log(path)?)).map_err(read_err)?;
+            let reader = BinReader::new(io::BufReader::new(open_log(path)?), survey);
+            return Ok((Source::Bin(Box::new(reader)), survey.has_sim));
+        }
+        let sim = has_simstate(path)?;
+        let reader = TlogReader::new(Counting {
+            inner: open_log(path)?,
+            bytes: 0,
+        });
+        Ok((Source::Tlog(reader), sim))
+    }
+
+    /// The next record: its time, header and message (`None` for a tlog
+    /// packet the dialect cannot parse); `None` at the end.
+    fn next(&mut self) -> io::Result<Option<(u64, MavHeader, Option<MavMessage>)>> {
+        match self {
+            Source::Tlog(r) => Ok(r
+                .next_record()?
+                .map(|rec| (rec.time_usec, rec.frame.header(), rec.frame.parse().ok()))),
+            Source::Bin(r) => Ok(r
+                .next_message()?
+                .map(|(t, msg)| (t, binlog::HEADER, Some(msg)))),
+        }
+    }
+
+    fn stats(&self) -> TlogStats {
+        match self {
+            Source::Tlog(r) => r.stats(),
+            Source::Bin(r) => r.stats(),
+        }
+    }
+
+    fn bytes_read(&self) -> u64 {
+        match self {
+            Source::Tlog(r) => r.get_ref().bytes,
+            Source::Bin(r) => r.bytes_read(),
+        }
+    }
+
+    fn truth_name(&self, sim: bool) -> &'static str {
+        match (self, sim) {
+            (_, false) => "attitude",
+            (Source::Tlog(_), true) => "simstate",
+            (Source::Bin(_), true) => "sim",
+        }
+    }
 }
 
 /// Whether the log carries SIMSTATE (looks at its first records only).
@@ -384,13 +483,8 @@ pub fn replay_and_learn(
     log: &Path,
     opts: &ReplayOptions,
 ) -> Result<(Report, BridgeState), ReplayError> {
-    let use_simstate = has_simstate(log)?;
-    let file = open_log(log)?;
-    let total = file.metadata().map(|m| m.len()).unwrap_or(0);
-    let mut reader = TlogReader::new(Counting {
-        inner: file,
-        bytes: 0,
-    });
+    let total = open_log(log)?.metadata().map(|m| m.len()).unwrap_or(0);
+    let (mut reader, use_simstate) = Source::open(log)?;
 
     let csv = match &opts.csv {
         Some(p) => {
@@ -451,7 +545,7 @@ pub fn replay_and_learn(
     let mut time_to_ready = None;
     let mut n = 0u64;
     loop {
-        let rec = match reader.next_record() {
+        let (time_usec, header, msg) = match reader.next() {
             Ok(Some(r)) => r,
             Ok(None) => break,
             Err(source) => {
@@ -462,19 +556,13 @@ pub fn replay_and_learn(
             }
         };
         n += 1;
-        let first = *first_us.get_or_insert(rec.time_usec);
-        last_us = last_us.max(rec.time_usec);
-        eval.log_s = rec.time_usec.saturating_sub(first) as f64 * 1e-6;
-        let Ok(msg) = rec.frame.parse() else {
+        let first = *first_us.get_or_insert(time_usec);
+        last_us = last_us.max(time_usec);
+        eval.log_s = time_usec.saturating_sub(first) as f64 * 1e-6;
+        let Some(msg) = msg else {
             continue;
         };
-        bridge.handle(
-            rec.time_usec,
-            &rec.frame.header(),
-            &msg,
-            &mut out,
-            &mut eval,
-        );
+        bridge.handle(time_usec, &header, &msg, &mut out, &mut eval);
         if time_to_ready.is_none() && bridge.readiness().is_ok() {
             time_to_ready = Some(eval.log_s);
         }
@@ -483,13 +571,13 @@ pub fn replay_and_learn(
                 .entry(o.msg.message_name().to_string())
                 .or_default() += 1;
             if let (Some(w), Some(p)) = (sent_writer.as_mut(), opts.sent.as_ref()) {
-                w.write_message(rec.time_usec, MavlinkVersion::V2, o.header, &o.msg)
+                w.write_message(time_usec, MavlinkVersion::V2, o.header, &o.msg)
                     .map_err(write_err(p))?;
             }
         }
         if let Some(b) = &bar {
             if n % 4096 == 0 {
-                b.set_position(reader.get_ref().bytes);
+                b.set_position(reader.bytes_read());
             }
         }
     }
@@ -499,9 +587,11 @@ pub fn replay_and_learn(
     eval.finish();
     let stats = reader.stats();
     if stats.records == 0 {
-        return Err(ReplayError::NoPackets {
-            path: log.to_owned(),
-            bytes: reader.get_ref().bytes,
+        let (path, bytes) = (log.to_owned(), reader.bytes_read());
+        return Err(match &reader {
+            Source::Bin(_) => ReplayError::NoDataflash { path, bytes },
+            Source::Tlog(_) if named_bin(log) => ReplayError::NoDataflash { path, bytes },
+            Source::Tlog(_) => ReplayError::NoPackets { path, bytes },
         });
     }
     let duration_s = last_us.saturating_sub(first_us.unwrap_or(0)) as f64 * 1e-6;
@@ -543,7 +633,7 @@ pub fn replay_and_learn(
         mag_delay_ms: bridge.mag_delay_ms(),
         mag_delay: describe_delay(bridge.mag_delay()),
         outages: eval.outages.clone(),
-        truth: if use_simstate { "simstate" } else { "attitude" }.to_string(),
+        truth: reader.truth_name(use_simstate).to_string(),
         heading_error_deg: HeadingErrors {
             raw: TrainOutage {
                 train: eval.raw_train.summary(),

@@ -119,7 +119,7 @@ pub struct Report {
     /// Whether `mag_delay_ms` was configured, estimated, or is not known yet.
     pub mag_delay: String,
     pub outages: Vec<OutageReport>,
-    /// `"simstate"` or `"attitude"`.
+    /// `"simstate"` (a tlog's SIMSTATE), `"sim"` (a .bin's SIM) or `"attitude"`.
     pub truth: String,
     pub heading_error_deg: HeadingErrors,
     pub sent_heading_error_deg: SentErrors,
