@@ -6,13 +6,15 @@ on any checkout, and .ci/run calls it before fuzzing. Each tlog seed is a run
 of whole records (a few kB) from one bundled log, taken at a few places; the
 core seeds are the same runs behind the core harness's 2-byte big-endian
 length prefix (see tests/it/harness.rs); the config seeds are the shipped
-TOML files.
+TOML files; the binlog seeds are the head of each bundled .bin (its FMT
+records and the first messages) and, after those FMT records, runs of
+records from a few places.
 """
 import pathlib
 import sys
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-SEED_BYTES = {"tlog": 4096, "core": 16384}
+SEED_BYTES = {"tlog": 4096, "core": 16384, "binlog": 8192}
 PLACES = (0.0, 0.3, 0.6, 0.9)
 
 
@@ -44,9 +46,26 @@ def cut(data, starts, at, size):
     return data[begin:end]
 
 
+def bin_record_starts(data):
+    """Offsets of the records of a clean DataFlash log, and where its FMTs end."""
+    lengths = {0x80: 89}
+    starts, p, fmt_end = [], 0, 0
+    while p + 3 <= len(data) and data[p:p + 2] == b"\xa3\x95":
+        kind = data[p + 2]
+        size = lengths.get(kind)
+        if size is None or p + size > len(data):
+            break
+        if kind == 0x80:
+            lengths[data[p + 3]] = data[p + 4]
+            fmt_end = p + size
+        starts.append(p)
+        p += size
+    return starts, fmt_end
+
+
 def main():
     out = ROOT / "fuzz" / "corpus"
-    for target in ("tlog", "core", "config"):
+    for target in ("tlog", "core", "config", "binlog"):
         (out / target).mkdir(parents=True, exist_ok=True)
     n = 0
     for log in sorted((ROOT / "sitl-logs").glob("*.tlog")):
@@ -61,6 +80,18 @@ def main():
             prefixed = len(seed).to_bytes(2, "big") + seed
             (out / "core" / f"{log.stem}_{k}").write_bytes(prefixed)
             n += 2
+    for log in sorted((ROOT / "sitl-logs").glob("*.bin")):
+        data = log.read_bytes()
+        starts, fmt_end = bin_record_starts(data)
+        if not starts:
+            continue
+        size = SEED_BYTES["binlog"]
+        (out / "binlog" / f"{log.stem}_head").write_bytes(data[:size])
+        n += 1
+        for k, at in enumerate(PLACES):
+            run = cut(data, starts, at, size)
+            (out / "binlog" / f"{log.stem}_{k}").write_bytes(data[:fmt_end] + run)
+            n += 1
     for toml in sorted((ROOT / "config").rglob("*.toml")):
         (out / "config" / toml.name).write_bytes(toml.read_bytes())
         n += 1

@@ -42,6 +42,11 @@ fn config_regressions() {
     run_all("config", harness::config);
 }
 
+#[test]
+fn binlog_regressions() {
+    run_all("binlog", harness::binlog);
+}
+
 /// The harnesses themselves on inputs that must pass: empty, and a slice of a
 /// real log (tlog and, with its length prefix, core), so that a harness that
 /// panics on good input is caught here, not only under the fuzzer.
@@ -70,4 +75,10 @@ fn the_harnesses_pass_on_good_input() {
     harness::config(b"");
     harness::config(magbridge::config::DEFAULT_TOML.as_bytes());
     harness::config(b"[output]\nrate_hz = 0\n");
+    let bin = std::fs::read(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("sitl-logs/car-loop_seed1_gpsloss.bin"),
+    )
+    .unwrap();
+    harness::binlog(&[]);
+    harness::binlog(&bin[..60_000]);
 }

@@ -558,3 +558,61 @@ fn shift_boot_time(msg: &mut MavMessage, us: i64) {
         _ => {}
     }
 }
+
+/// Bytes → the DataFlash guard, the crate's reader behind it, and the
+/// conversion to MAVLink, then the core. Every byte passed on in a record or
+/// counted as skipped; the same messages however the input arrives; every
+/// message converts at the boundary and goes through the core without a panic.
+pub fn binlog(data: &[u8]) {
+    use magbridge::binlog::{self, BinReader};
+    // A slice never fails to read: an error here is a bug.
+    let survey = binlog::survey(data).expect("a slice reads without error");
+    let mut whole = BinReader::new(data, survey);
+    let mut messages = Vec::new();
+    while let Some(m) = whole.next_message().expect("a slice reads without error") {
+        messages.push(m);
+    }
+    let s = whole.guard_state();
+    assert_eq!(
+        s.passed_bytes + s.skipped_bytes,
+        data.len() as u64,
+        "every byte passed on or skipped: {s:?}"
+    );
+    assert!(s.truncated_bytes <= s.skipped_bytes, "{s:?}");
+    // The first byte chooses how the input arrives; the messages must not depend on it.
+    let step = usize::from(data.first().copied().unwrap_or(1)).max(1);
+    let mut split = BinReader::new(Trickle { data, step }, survey);
+    let mut again = Vec::new();
+    while let Some(m) = split.next_message().expect("a slice reads without error") {
+        again.push(m);
+    }
+    assert_eq!(again.len(), messages.len());
+    for (a, b) in again.iter().zip(&messages) {
+        // NaN rates (ATTITUDE before any IMU) differ from themselves: compare bytes.
+        assert_eq!(a.0, b.0);
+        assert_eq!(format!("{:?}", a.1), format!("{:?}", b.1));
+    }
+    let mut bridge = Bridge::new(&Config::embedded());
+    let mut out: Vec<Outgoing> = Vec::new();
+    for (t, msg) in &messages {
+        let _ = telemetry::from_mavlink(&binlog::HEADER, msg);
+        let _ = telemetry::imu_from_mavlink(msg);
+        bridge.handle(*t, &binlog::HEADER, msg, &mut out, &mut NoObserver);
+        out.clear();
+    }
+}
+
+/// A reader that hands out at most `step` bytes a call.
+struct Trickle<'a> {
+    data: &'a [u8],
+    step: usize,
+}
+
+impl std::io::Read for Trickle<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.step.min(buf.len()).min(self.data.len());
+        buf[..n].copy_from_slice(&self.data[..n]);
+        self.data = &self.data[n..];
+        Ok(n)
+    }
+}
