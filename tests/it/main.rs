@@ -5,6 +5,7 @@
 mod anomaly;
 mod architecture;
 mod bad_input;
+mod binlog;
 mod check;
 mod closed_loop;
 mod common;
