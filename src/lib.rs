@@ -43,7 +43,8 @@
 //!   (STATUSTEXT and NAMED_VALUE_FLOAT for the ground station), [`core::following`]
 //!   (whether the autopilot's yaw follows ours), [`core::check`] (the parameters that
 //!   decide whether our heading is used, read and judged), [`core::citizen`]
-//!   (heartbeat, stream requests, source-set switch), [`core::param_server`] (the
+//!   (heartbeat, stream requests, source-set switch), [`core::session`] (all of it in
+//!   one `LiveCore`, which `run` and replay both drive), [`core::param_server`] (the
 //!   parameter protocol for our settings), [`core::state`] (the saved state's type and
 //!   JSON).
 //! - [`live`]: the live bridge (`magbridge run`) on tokio: links, reconnects, signals;

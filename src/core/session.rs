@@ -137,6 +137,11 @@ pub struct LiveCore {
     checked: bool,
     /// Our settings as MAVLink parameters.
     settings: ParamServer,
+    /// A recorded log, not a live autopilot: nothing answers, so nothing is
+    /// asked (streams, parameters) and nothing in the log is answered (a
+    /// ground station's parameter requests); a source-set command counts
+    /// as accepted, as ArduPilot accepts a set it has.
+    recorded: bool,
 }
 
 impl LiveCore {
@@ -163,7 +168,18 @@ impl LiveCore {
             params: None,
             checked: false,
             settings: ParamServer::new(cfg.clone(), Overrides::default()),
+            recorded: false,
         }
+    }
+
+    /// For a recorded log (`replay`): the same duties where they decide
+    /// what is sent (the heading, the source sets), none that wait for an
+    /// autopilot to answer.
+    pub fn replaying(cfg: &Config) -> Self {
+        let mut core = Self::new(cfg);
+        core.recorded = true;
+        core.checked = true;
+        core
     }
 
     /// With the overrides `cfg` was started with (already laid over it),
@@ -272,7 +288,11 @@ impl LiveCore {
         let mut answers = Vec::new();
         let ours = (self.our_system_id(), self.cfg.output.component_id);
         let firmware = self.bridge.firmware().unwrap_or(Firmware::ArduPilot);
-        let accepted = self.settings.on_message(msg, ours, firmware, &mut answers);
+        let accepted = if self.recorded {
+            None
+        } else {
+            self.settings.on_message(msg, ours, firmware, &mut answers)
+        };
         for m in answers {
             self.push(m);
         }
@@ -282,7 +302,7 @@ impl LiveCore {
         if !self.from_autopilot(header) {
             return;
         }
-        if !known_before {
+        if !known_before && !self.recorded {
             if let Some((s, c)) = self.bridge.autopilot() {
                 tracing::info!(
                     system_id = s,
@@ -349,6 +369,12 @@ impl LiveCore {
             s.poll(wall_s, target, &mut cmds);
         }
         self.source.poll(wall_s, target, &mut cmds);
+        if self.recorded && !cmds.is_empty() {
+            self.source.on_ack(
+                wall_s,
+                mavlink::dialects::ardupilotmega::MavResult::MAV_RESULT_ACCEPTED,
+            );
+        }
         let told = self.source_sets_told;
         for &(_, set, acknowledged) in self.source.history.get(told..).unwrap_or(&[]) {
             self.bridge.on_source_set(set, acknowledged);

@@ -20,15 +20,19 @@ use mavlink::{MavHeader, MavlinkVersion, Message};
 use crate::binlog::{self, BinReader};
 
 use crate::config::Config;
-use crate::core::bridge::{Bridge, Event, Observer, Outgoing};
+use crate::core::bridge::{Bridge, Event, Observer};
+use crate::core::session::LiveCore;
 use crate::core::state::BridgeState;
 use crate::estimator::angle;
 use crate::estimator::gps::GpsState;
 use crate::replay::plot::{PlotData, PlotPoint};
 use crate::replay::report::{
-    ErrorStats, HeadingErrors, OutageReport, Report, SentErrors, TrainOutage,
+    ErrorStats, HeadingErrors, OutageReport, Report, SentErrors, SourceSetSwitch, TrainOutage,
 };
 use crate::tlog::{TlogReader, TlogStats, TlogWriter};
+
+/// How often the session's periodic duties run, seconds of log time (as `run`'s tick).
+const TICK_S: f64 = 0.1;
 
 /// SIMSTATE's message id (ArduPilot dialect).
 const SIMSTATE_ID: u32 = 164;
@@ -523,8 +527,8 @@ pub fn replay_and_learn(
         None => None,
     };
 
-    let mut bridge = Bridge::new(cfg);
-    bridge.set_forced_outages(opts.outages.clone());
+    let mut core = LiveCore::replaying(cfg);
+    core.bridge.set_forced_outages(opts.outages.clone());
     let mut eval = Evaluator {
         use_simstate,
         log_s: 0.0,
@@ -557,11 +561,11 @@ pub fn replay_and_learn(
         b
     });
 
-    let mut out: Vec<Outgoing> = Vec::new();
     let mut sent_counts: BTreeMap<String, u64> = BTreeMap::new();
     let (mut first_us, mut last_us) = (None, 0u64);
     let mut time_to_ready = None;
     let mut n = 0u64;
+    let mut next_tick_s = 0.0;
     loop {
         let (time_usec, header, msg) = match reader.next() {
             Ok(Some(r)) => r,
@@ -580,11 +584,17 @@ pub fn replay_and_learn(
         let Some(msg) = msg else {
             continue;
         };
-        bridge.handle(time_usec, &header, &msg, &mut out, &mut eval);
-        if time_to_ready.is_none() && bridge.readiness().is_ok() {
+        // The log's time is the session's wall time: its duties (the
+        // source-set switch) run as they would have live.
+        core.on_message_observed(eval.log_s, time_usec, &header, &msg, &mut eval);
+        if eval.log_s >= next_tick_s {
+            core.on_tick(eval.log_s);
+            next_tick_s = eval.log_s + TICK_S;
+        }
+        if time_to_ready.is_none() && core.bridge.readiness().is_ok() {
             time_to_ready = Some(eval.log_s);
         }
-        for o in out.drain(..) {
+        for o in core.out.drain(..) {
             *sent_counts
                 .entry(o.msg.message_name().to_string())
                 .or_default() += 1;
@@ -614,7 +624,7 @@ pub fn replay_and_learn(
     }
     let duration_s = last_us.saturating_sub(first_us.unwrap_or(0)) as f64 * 1e-6;
     if let Some(o) = eval.outages.last_mut() {
-        if bridge.gps_state() == GpsState::Lost {
+        if core.bridge.gps_state() == GpsState::Lost {
             o.end_s = duration_s;
         }
     }
@@ -637,20 +647,26 @@ pub fn replay_and_learn(
             })?;
     }
 
-    let counters = bridge.counters();
+    let counters = core.bridge.counters();
     let share = |k: u64| (eval.sent.n() > 0).then(|| k as f64 / eval.sent.n() as f64);
     let report = Report {
         log: log.display().to_string(),
-        model: bridge.model_name().to_string(),
+        model: core.bridge.model_name().to_string(),
         messages: stats.records,
         skipped_bytes: stats.skipped_bytes,
         crc_errors: stats.crc_errors,
         duration_s,
         mag_samples: counters.mag_samples,
         training_samples: counters.training_samples,
-        mag_delay_ms: bridge.mag_delay_ms(),
-        mag_delay: describe_delay(bridge.mag_delay()),
+        mag_delay_ms: core.bridge.mag_delay_ms(),
+        mag_delay: describe_delay(core.bridge.mag_delay()),
         outages: eval.outages.clone(),
+        source_sets: core
+            .source
+            .history
+            .iter()
+            .map(|&(log_s, set, _)| SourceSetSwitch { log_s, set })
+            .collect(),
         truth: reader.truth_name(use_simstate).to_string(),
         heading_error_deg: HeadingErrors {
             raw: TrainOutage {
@@ -673,7 +689,7 @@ pub fn replay_and_learn(
         tlog: stats,
         counters,
     };
-    Ok((report, bridge.snapshot()))
+    Ok((report, core.bridge.snapshot()))
 }
 
 /// How the magnetometer delay is known, for the report.

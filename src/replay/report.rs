@@ -103,6 +103,14 @@ pub struct OutageReport {
     pub sent: u64,
 }
 
+/// An EKF source-set switch the bridge commanded (`output.switch_source_set`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct SourceSetSwitch {
+    /// Seconds from the log's first record.
+    pub log_s: f64,
+    pub set: u8,
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct Report {
     pub log: String,
@@ -119,6 +127,9 @@ pub struct Report {
     /// Whether `mag_delay_ms` was configured, estimated, or is not known yet.
     pub mag_delay: String,
     pub outages: Vec<OutageReport>,
+    /// The source-set switches commanded, as a live run would have (a
+    /// replay takes each as accepted: nobody answers).
+    pub source_sets: Vec<SourceSetSwitch>,
     /// `"simstate"` (a tlog's SIMSTATE), `"sim"` (a .bin's SIM) or `"attitude"`.
     pub truth: String,
     pub heading_error_deg: HeadingErrors,
@@ -218,6 +229,14 @@ impl Report {
                     Some(r) => format!("no heading sent: model not ready ({r})"),
                 }
             );
+        }
+        if !self.source_sets.is_empty() {
+            let sets: Vec<String> = self
+                .source_sets
+                .iter()
+                .map(|x| format!("set {} at {:.1} s", x.set, x.log_s))
+                .collect();
+            s += &format!("  EKF source {}\n", sets.join(", "));
         }
         s
     }

@@ -453,3 +453,50 @@ fn evaluate_tables_every_model_and_masks_the_tail_where_there_is_no_outage() {
     let rms = |i: usize| rows[i]["outage_rms"].as_f64().unwrap();
     assert!(rms(1) < 1.0 && rms(0) > 5.0, "{} {}", rms(0), rms(1));
 }
+
+/// With the rover example's `switch_source_set`, replay shows when the
+/// autopilot would have been switched to set 2 and back, and `--sent` holds
+/// the commands, as a live run sends them.
+#[test]
+fn replay_reports_the_source_set_switches_a_live_run_would_command() {
+    let cfg = Config::load(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("config/examples/ardupilot-rover.toml"),
+    )
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let sent = dir.path().join("sent.tlog");
+    let opts = ReplayOptions {
+        sent: Some(sent.clone()),
+        ..Default::default()
+    };
+    let r = replay(&cfg, &log("car-loop_seed2_gpsloss.tlog"), &opts).unwrap();
+    let sets: Vec<(u8, f64)> = r.source_sets.iter().map(|s| (s.set, s.log_s)).collect();
+    assert_eq!(r.outages.len(), 1);
+    let o = &r.outages[0];
+    // Set 2 with the outage's first heading, set 1 once GPS is healthy again.
+    assert_eq!(sets.len(), 2, "{sets:?}");
+    assert_eq!(sets[0].0, 2);
+    assert!((sets[0].1 - o.start_s).abs() < 0.5, "{sets:?} {o:?}");
+    assert_eq!(sets[1].0, 1);
+    assert!(
+        sets[1].1 >= o.end_s - 0.5 && sets[1].1 < o.end_s + 15.0,
+        "{sets:?} {o:?}"
+    );
+    let bytes = std::fs::read(&sent).unwrap();
+    let commanded: Vec<f32> = TlogReader::new(&bytes[..])
+        .filter_map(|rec| match rec.ok()?.frame.parse().ok()? {
+            MavMessage::COMMAND_LONG(c)
+                if c.command
+                    == mavlink::dialects::ardupilotmega::MavCmd::MAV_CMD_SET_EKF_SOURCE_SET =>
+            {
+                Some(c.param1)
+            }
+            _ => None,
+        })
+        .collect();
+    assert_eq!(commanded, [2.0, 1.0]);
+    // The default config leaves the autopilot's sources alone.
+    assert!(run("car-loop_seed2_gpsloss.tlog", &[])
+        .source_sets
+        .is_empty());
+}
