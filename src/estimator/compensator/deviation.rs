@@ -22,6 +22,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::estimator::compensator::gate::{Gate, GateRule};
+
 use super::wls::{Wls, N};
 use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome, Uncertainty};
 use crate::estimator::angle;
@@ -105,7 +107,8 @@ pub struct DeviationCurve {
     fit: Wls,
     /// σ², the noise part of the innovation variance, rad².
     noise_var: f64,
-    consecutive_rejections: u32,
+    #[serde(rename = "consecutive_rejections")]
+    gate: Gate,
     stats: DeviationStats,
 }
 
@@ -116,13 +119,20 @@ fn regressors(m: f64) -> [f64; N] {
 }
 
 impl DeviationCurve {
+    fn gate_rule(&self) -> GateRule {
+        GateRule {
+            after: self.cfg.gate_after,
+            reopen_after: self.cfg.gate_reopen_after,
+        }
+    }
+
     pub fn new(cfg: &DeviationConfig) -> DeviationCurve {
         let r2 = cfg.r_deg.to_radians().powi(2);
         let p0 = cfg.prior_sigma_deg.to_radians().powi(2);
         DeviationCurve {
             fit: Wls::new(&[[0.0; N]], [r2 / p0; N], cfg.forgetting),
             noise_var: r2,
-            consecutive_rejections: 0,
+            gate: Gate::default(),
             stats: DeviationStats::default(),
             cfg: cfg.clone(),
         }
@@ -209,11 +219,10 @@ impl Compensator for DeviationCurve {
         let delta = self.fit.output(0, &phi);
         let nu = angle::diff(reference_rad, m + delta);
         let spread = 1.0 + self.fit.leverage(&phi);
-        let reopening = self.consecutive_rejections >= self.cfg.gate_reopen_after;
-        let gated = self.stats.accepted >= self.cfg.gate_after && !reopening;
-        if gated && nu * nu > self.cfg.gate_sigma.powi(2) * self.sigma2() * spread {
+        let check = self.gate.check(self.gate_rule(), self.stats.accepted);
+        if check.tested && nu * nu > self.cfg.gate_sigma.powi(2) * self.sigma2() * spread {
             self.stats.rejected_gate += 1;
-            self.consecutive_rejections = self.consecutive_rejections.saturating_add(1);
+            self.gate.refused();
             return TrainOutcome {
                 innovation_rad: nu,
                 accepted: false,
@@ -232,11 +241,11 @@ impl Compensator for DeviationCurve {
             .accepted
             .clamp(1, u64::from(self.cfg.innovation_window.max(1)));
         self.noise_var += (nu * nu / spread - self.noise_var) / len as f64;
-        if reopening {
+        if check.reopening {
             self.stats.gate_reopened += 1;
             self.noise_var = self.noise_var.max(nu * nu);
         }
-        self.consecutive_rejections = 0;
+        self.gate.learned();
         TrainOutcome {
             innovation_rad: nu,
             accepted: true,

@@ -49,6 +49,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::estimator::compensator::gate::{Gate, GateRule};
+
 use super::wls::{Wls, N};
 use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome, Uncertainty};
 use crate::estimator::angle;
@@ -178,7 +180,8 @@ pub struct FieldModel {
     noise_var: [f64; 3],
     /// R̂ψ, the heading innovation variance the parameters do not explain, rad².
     heading_var: f64,
-    consecutive_rejections: u32,
+    #[serde(rename = "consecutive_rejections")]
+    gate: Gate,
     stats: FieldStats,
     /// Sample time of the last update, for the forgetting over time.
     #[serde(default)]
@@ -216,6 +219,13 @@ fn finite(v: &[f64]) -> bool {
 }
 
 impl FieldModel {
+    fn gate_rule(&self) -> GateRule {
+        GateRule {
+            after: self.cfg.gate_after,
+            reopen_after: self.cfg.gate_reopen_after,
+        }
+    }
+
     pub fn new(cfg: &FieldConfig) -> FieldModel {
         let s2 = (cfg.field_sigma_mgauss / FIELD_SCALE_MG).powi(2);
         let pa = cfg.prior_soft_sigma.powi(2);
@@ -234,7 +244,7 @@ impl FieldModel {
             ),
             noise_var: [s2; 3],
             heading_var: cfg.sigma_floor_deg.to_radians().powi(2),
-            consecutive_rejections: 0,
+            gate: Gate::default(),
             stats: FieldStats::default(),
             last_update_t_s: None,
             cfg: cfg.clone(),
@@ -481,11 +491,11 @@ impl Compensator for FieldModel {
         let chi2: f64 = (0..3)
             .map(|r| e[r] * e[r] / (self.sigma2(r) * (1.0 + lev)))
             .sum();
-        let reopening = self.consecutive_rejections >= self.cfg.gate_reopen_after;
-        let gated = self.stats.accepted >= self.cfg.gate_after && !reopening;
-        if gated && (chi2.is_nan() || chi2 > self.cfg.gate_chi2) {
+        let check = self.gate.check(self.gate_rule(), self.stats.accepted);
+        let reopening = check.reopening;
+        if check.tested && (chi2.is_nan() || chi2 > self.cfg.gate_chi2) {
             self.stats.rejected_gate += 1;
-            self.consecutive_rejections = self.consecutive_rejections.saturating_add(1);
+            self.gate.refused();
             return skipped(nu);
         }
         // Forgetting over the time since the last update. A gap counts as a
@@ -525,7 +535,7 @@ impl Compensator for FieldModel {
         if reopening {
             self.stats.gate_reopened += 1;
         }
-        self.consecutive_rejections = 0;
+        self.gate.learned();
         TrainOutcome {
             innovation_rad: nu,
             accepted: true,

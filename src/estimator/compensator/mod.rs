@@ -6,6 +6,7 @@
 
 pub mod deviation;
 pub mod field;
+pub mod gate;
 pub mod hybrid;
 pub mod paper;
 pub mod raw;

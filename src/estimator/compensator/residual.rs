@@ -70,6 +70,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::estimator::compensator::gate::{Gate, GateRule};
+
 use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome, Uncertainty};
 use crate::estimator::angle;
 use crate::estimator::config_check::{ConfigError, Section};
@@ -306,7 +308,8 @@ pub struct ResidualNet {
     noise_var: f64,
     /// Sample time of the last accepted update, for the random walk.
     last_t_s: Option<f64>,
-    consecutive_rejections: u32,
+    #[serde(rename = "consecutive_rejections")]
+    gate: Gate,
     stats: ResidualStats,
 }
 
@@ -317,6 +320,13 @@ struct Forward {
 }
 
 impl ResidualNet {
+    fn gate_rule(&self) -> GateRule {
+        GateRule {
+            after: self.cfg.gate_after,
+            reopen_after: self.cfg.gate_reopen_after,
+        }
+    }
+
     pub fn new(cfg: &ResidualConfig) -> ResidualNet {
         let mut rng = SplitMix64::new(cfg.seed);
         let p_out = cfg.prior_sigma_deg.to_radians().powi(2);
@@ -333,7 +343,7 @@ impl ResidualNet {
             groups,
             noise_var: cfg.r_deg.to_radians().powi(2),
             last_t_s: None,
-            consecutive_rejections: 0,
+            gate: Gate::default(),
             stats: ResidualStats::default(),
             cfg: cfg.clone(),
         }
@@ -512,11 +522,10 @@ impl Compensator for ResidualNet {
         self.stats.new_samples += 1;
         let hph = self.weight_variance(&fw.jac);
         let s = hph + self.r();
-        let reopening = self.consecutive_rejections >= self.cfg.gate_reopen_after;
-        let gated = self.stats.accepted >= self.cfg.gate_after && !reopening;
-        if gated && !(nu * nu <= self.cfg.gate_sigma.powi(2) * s) {
+        let check = self.gate.check(self.gate_rule(), self.stats.accepted);
+        if check.tested && !(nu * nu <= self.cfg.gate_sigma.powi(2) * s) {
             self.stats.rejected_gate += 1;
-            self.consecutive_rejections = self.consecutive_rejections.saturating_add(1);
+            self.gate.refused();
             return skipped(nu);
         }
         // The random walk since the last update, then the measurement.
@@ -532,14 +541,14 @@ impl Compensator for ResidualNet {
             .stats
             .accepted
             .clamp(1, u64::from(self.cfg.innovation_window.max(1))) as f64;
-        let v = if reopening {
+        let v = if check.reopening {
             self.stats.gate_reopened += 1;
             self.noise_var.max(nu * nu)
         } else {
             self.noise_var
         };
         self.noise_var = v + (nu * nu - hph - v) / len;
-        self.consecutive_rejections = 0;
+        self.gate.learned();
         TrainOutcome {
             innovation_rad: nu,
             accepted: true,

@@ -60,6 +60,8 @@ mod tests;
 
 use serde::{Deserialize, Serialize};
 
+use crate::estimator::compensator::gate::{Gate, GateRule};
+
 use super::{CompInput, Compensator, Estimate, ModelState, TrainOutcome, Uncertainty};
 use crate::estimator::angle;
 use crate::estimator::config_check::{ConfigError, Section};
@@ -261,11 +263,19 @@ pub struct PaperNet {
     /// (see [`trust_at_bins`]) and kept so that `predict` stays O(1).
     #[serde(skip)]
     trust: Vec<f64>,
-    consecutive_rejections: u32,
+    #[serde(rename = "consecutive_rejections")]
+    gate: Gate,
     stats: PaperStats,
 }
 
 impl PaperNet {
+    fn gate_rule(&self) -> GateRule {
+        GateRule {
+            after: self.cfg.gate_after,
+            reopen_after: self.cfg.gate_reopen_after,
+        }
+    }
+
     /// A fresh, untrained net (it returns about the raw heading).
     ///
     /// The configuration should have passed [`PaperConfig::validate`]; the
@@ -300,7 +310,7 @@ impl PaperNet {
             fallback_var: cfg.r_rad2(),
             blend_counts: vec![0; BLEND_BINS],
             trust: trust_at_bins(&cfg, &[0; BLEND_BINS]),
-            consecutive_rejections: 0,
+            gate: Gate::default(),
             stats: PaperStats::default(),
             cfg,
         }
@@ -409,8 +419,10 @@ impl Compensator for PaperNet {
         self.stats.new_samples += 1;
         let u = normalise(m);
         let sector = angle::sector(m, self.coverage.len());
-        let reopening = self.consecutive_rejections >= self.cfg.gate_reopen_after;
-        let gate = (self.coverage[sector] >= self.cfg.gate_after && !reopening)
+        // Tested once this sample's sector has been learned.
+        let check = self.gate.check(self.gate_rule(), self.coverage[sector]);
+        let gate = check
+            .tested
             .then(|| self.cfg.r_rad2().max(self.innovation_var));
         // What `predict` said before this sample, for the innovation reported.
         let said = self.blend(m, self.net_output(m), self.confidence(m));
@@ -418,7 +430,7 @@ impl Compensator for PaperNet {
         let (innovation, hph) = match self.ekf_update(u, reference_rad, gate) {
             Update::Gated => {
                 self.stats.rejected_gate += 1;
-                self.consecutive_rejections = self.consecutive_rejections.saturating_add(1);
+                self.gate.refused();
                 return TrainOutcome {
                     innovation_rad: reported,
                     accepted: false,
@@ -445,11 +457,11 @@ impl Compensator for PaperNet {
                 self.trust = trust_at_bins(&self.cfg, &self.blend_counts);
             }
         }
-        if reopening {
+        if check.reopening {
             self.stats.gate_reopened += 1;
             self.innovation_var = self.innovation_var.max(innovation * innovation);
         }
-        self.consecutive_rejections = 0;
+        self.gate.learned();
         self.learn_seam_image(u, reference_rad);
         self.buffer.push(sector, Sample { u, reference_rad });
         for _ in 0..self.cfg.revisit_per_sample {

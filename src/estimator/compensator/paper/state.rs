@@ -6,6 +6,7 @@ use serde::Deserialize;
 use super::blend::trust_at_bins;
 use super::buffer::ReplayBuffer;
 use super::{PaperConfig, PaperNet, PaperStats, BLEND_BINS};
+use crate::estimator::compensator::gate::Gate;
 
 /// The serialised form of [`PaperNet`], checked before it becomes one.
 #[derive(Deserialize)]
@@ -99,7 +100,7 @@ impl TryFrom<PaperNetState> for PaperNet {
             fallback_var: st.fallback_var,
             blend_counts: st.blend_counts,
             trust,
-            consecutive_rejections: st.consecutive_rejections,
+            gate: Gate::with_refusals(st.consecutive_rejections),
             stats: st.stats,
         })
     }
