@@ -176,12 +176,7 @@ fn main() {
     };
     let mut cfg = Config::embedded();
     let mut trainer = Bridge::new(&cfg);
-    let mut out = Vec::new();
-    for (t, f) in simulated(150.0, 1) {
-        if let Ok(msg) = f.parse() {
-            trainer.handle(t, &f.header(), &msg, &mut out, &mut NoObserver);
-        }
-    }
+    magbridge::replay::play(&mut trainer, simulated(150.0, 1), &mut NoObserver);
     assert_eq!(trainer.readiness(), Ok(()), "the trainer is ready");
     let store = match StateStore::open(dir.path()) {
         Ok(s) => s,
