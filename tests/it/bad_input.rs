@@ -2,25 +2,11 @@
 //! Never a panic.
 
 use std::path::Path;
-use std::process::{Command, Output};
 
-fn magbridge(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_magbridge"))
-        .args(args)
-        .output()
-        .expect("run magbridge")
-}
+use crate::common::{assert_exit2_naming, magbridge, random_bytes};
 
-fn stderr(o: &Output) -> String {
+fn stderr(o: &std::process::Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn assert_exit2_naming(o: &Output, needle: &str) {
-    let e = stderr(o);
-    assert_eq!(o.status.code(), Some(2), "stderr: {e}");
-    assert!(e.contains(needle), "{needle:?} not in {e:?}");
-    assert!(!e.contains("panicked"), "{e}");
-    assert_eq!(e.trim().lines().count(), 1, "one line expected: {e:?}");
 }
 
 #[test]
@@ -40,15 +26,7 @@ fn a_directory() {
 #[test]
 fn files_without_mavlink() {
     let d = tempfile::tempdir().unwrap();
-    let mut seed = 0x1234_5678_9abc_def0u64;
-    let random: Vec<u8> = (0..20_000)
-        .map(|_| {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 24) as u8
-        })
-        .collect();
+    let random = random_bytes(0x1234_5678_9abc_def0, 20_000);
     let cases: [(&str, Vec<u8>); 3] = [
         ("empty.tlog", Vec::new()),
         (

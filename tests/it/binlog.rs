@@ -4,7 +4,6 @@
 //! and no byte sequence makes the reader panic.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use magbridge::config::Config;
 use magbridge::replay::{replay, report::Report, ReplayOptions};
@@ -12,6 +11,7 @@ use magbridge::sim::{self, Scenario, SimOptions};
 use magbridge::tlog::TlogWriter;
 use proptest::prelude::*;
 
+use crate::common::{assert_exit2_naming, magbridge, random_bytes};
 use crate::harness;
 
 /// `magbridge simulate --scenario car-loop --seed 1 --seconds 300 --outage 240:300 --format bin`
@@ -151,25 +151,10 @@ fn a_bin_cut_mid_record_replays_to_where_it_ends() {
     assert_eq!(r.tlog.records, r.messages);
 }
 
-fn magbridge(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_magbridge"))
-        .args(args)
-        .output()
-        .expect("run magbridge")
-}
-
 #[test]
 fn bad_bins_exit_2_with_one_line_naming_the_file() {
     let d = tempfile::tempdir().unwrap();
-    let mut seed = 0x0bad_b105_u64;
-    let random: Vec<u8> = (0..20_000)
-        .map(|_| {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 24) as u8
-        })
-        .collect();
+    let random = random_bytes(0x0bad_b105, 20_000);
     let mut magic_then_garbage = vec![0xA3, 0x95];
     magic_then_garbage.extend_from_slice(&random[..5000]);
     let cases: [(&str, Vec<u8>); 4] = [
@@ -182,15 +167,12 @@ fn bad_bins_exit_2_with_one_line_naming_the_file() {
         let p = d.path().join(name);
         std::fs::write(&p, bytes).unwrap();
         let o = magbridge(&["replay", p.to_str().unwrap()]);
+        assert_exit2_naming(&o, name);
         let e = String::from_utf8_lossy(&o.stderr);
-        assert_eq!(o.status.code(), Some(2), "{name}: {e}");
-        assert_eq!(
-            e.trim().lines().count(),
-            1,
-            "{name}: one line expected: {e:?}"
+        assert!(
+            e.contains("no DataFlash record") && e.contains("A3 95"),
+            "{e}"
         );
-        assert!(e.contains(name) && e.contains("no DataFlash record"), "{e}");
-        assert!(e.contains("A3 95") && !e.contains("panicked"), "{e}");
     }
 }
 

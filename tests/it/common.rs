@@ -96,3 +96,32 @@ pub fn compass_calibration(offsets_mgauss: [f32; 3], diagonal: f32) -> Vec<(&'st
     );
     p
 }
+
+/// Runs the built binary with `args`.
+pub fn magbridge(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_magbridge"))
+        .args(args)
+        .output()
+        .expect("run magbridge")
+}
+
+/// A person's error: exit code 2, one line naming `needle`, no panic.
+pub fn assert_exit2_naming(o: &std::process::Output, needle: &str) {
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "stderr: {e}");
+    assert!(e.contains(needle), "{needle:?} not in {e:?}");
+    assert!(!e.contains("panicked"), "{e}");
+    assert_eq!(e.trim().lines().count(), 1, "one line expected: {e:?}");
+}
+
+/// `n` bytes of xorshift noise from `seed`: a file that is nothing at all.
+pub fn random_bytes(mut seed: u64, n: usize) -> Vec<u8> {
+    (0..n)
+        .map(|_| {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 24) as u8
+        })
+        .collect()
+}

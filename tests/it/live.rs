@@ -11,6 +11,8 @@ use magbridge::sim::standin::{play_to_run, StandinOptions, StandinReport};
 use magbridge::sim::{self, Scenario, SimOptions};
 use magbridge::tlog::Frame;
 
+use crate::common::{assert_exit2_naming, magbridge};
+
 fn simulated(seconds: f64, outages: Vec<(f64, f64)>) -> Vec<(u64, Frame)> {
     let opts = SimOptions {
         scenario: Scenario::CarLoop,
@@ -183,20 +185,6 @@ async fn no_acks_fall_back_and_a_silent_autopilot_is_reported_then_resumed() {
     assert_eq!(status["gps"], "healthy", "{status}");
     assert_eq!(status["training_samples"], s.training_samples);
     assert_eq!(status["sent"], 0);
-}
-
-fn magbridge(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_magbridge"))
-        .args(args)
-        .output()
-        .unwrap()
-}
-
-fn assert_exit2_naming(o: &std::process::Output, needle: &str) {
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(2), "{e}");
-    assert_eq!(e.trim().lines().count(), 1, "{e}");
-    assert!(e.contains(needle), "{e}");
 }
 
 #[test]
