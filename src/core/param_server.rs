@@ -162,6 +162,15 @@ mod tests {
             .collect()
     }
 
+    fn read(id: &str, param_index: i16) -> MavMessage {
+        MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
+            param_index,
+            target_system: 1,
+            target_component: 197,
+            param_id: id.into(),
+        })
+    }
+
     fn set(name: &str, value: f32, param_type: MavParamType, target: (u8, u8)) -> MavMessage {
         MavMessage::PARAM_SET(PARAM_SET_DATA {
             param_value: value,
@@ -209,12 +218,7 @@ mod tests {
         let mut out = Vec::new();
         let (i, _) = by_name("MB_RATE_HZ").unwrap();
         for (id, index) in [("MB_RATE_HZ", -1), ("", i as i16)] {
-            let read = MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
-                param_index: index,
-                target_system: 1,
-                target_component: 197,
-                param_id: id.into(),
-            });
+            let read = read(id, index);
             s.on_message(&read, OURS, Firmware::ArduPilot, &mut out);
         }
         let v = values(&out);
@@ -225,12 +229,7 @@ mod tests {
         // An unknown name and an index past the end get no answer.
         out.clear();
         for (id, index) in [("MB_NOPE", -1), ("", SETTINGS.len() as i16)] {
-            let read = MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
-                param_index: index,
-                target_system: 1,
-                target_component: 197,
-                param_id: id.into(),
-            });
+            let read = read(id, index);
             s.on_message(&read, OURS, Firmware::ArduPilot, &mut out);
         }
         assert!(out.is_empty());
@@ -313,12 +312,7 @@ mod tests {
         assert_eq!(v[0].param_value.to_bits(), 2);
         assert_eq!(v[0].param_index as usize, i);
         out.clear();
-        let read = MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
-            param_index: i as i16,
-            target_system: 1,
-            target_component: 197,
-            param_id: "".into(),
-        });
+        let read = read("", i as i16);
         s.on_message(&read, OURS, Firmware::ArduPilot, &mut out);
         assert_eq!(values(&out)[0].param_value, 2.0);
     }
