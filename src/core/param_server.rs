@@ -218,8 +218,7 @@ mod tests {
         let mut out = Vec::new();
         let (i, _) = by_name("MB_RATE_HZ").unwrap();
         for (id, index) in [("MB_RATE_HZ", -1), ("", i as i16)] {
-            let read = read(id, index);
-            s.on_message(&read, OURS, Firmware::ArduPilot, &mut out);
+            s.on_message(&read(id, index), OURS, Firmware::ArduPilot, &mut out);
         }
         let v = values(&out);
         assert_eq!(v.len(), 2);
@@ -229,8 +228,7 @@ mod tests {
         // An unknown name and an index past the end get no answer.
         out.clear();
         for (id, index) in [("MB_NOPE", -1), ("", SETTINGS.len() as i16)] {
-            let read = read(id, index);
-            s.on_message(&read, OURS, Firmware::ArduPilot, &mut out);
+            s.on_message(&read(id, index), OURS, Firmware::ArduPilot, &mut out);
         }
         assert!(out.is_empty());
     }
@@ -312,8 +310,7 @@ mod tests {
         assert_eq!(v[0].param_value.to_bits(), 2);
         assert_eq!(v[0].param_index as usize, i);
         out.clear();
-        let read = read("", i as i16);
-        s.on_message(&read, OURS, Firmware::ArduPilot, &mut out);
+        s.on_message(&read("", i as i16), OURS, Firmware::ArduPilot, &mut out);
         assert_eq!(values(&out)[0].param_value, 2.0);
     }
 }
