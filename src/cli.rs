@@ -387,7 +387,9 @@ fn simulate(opts: &SimOptions, format: LogFormat, out: &Path) -> anyhow::Result<
 
 /// `magbridge check`: 0 when all is well, 1 with findings.
 fn check(config: Option<&Path>, connect: Option<String>) -> anyhow::Result<ExitCode> {
-    let mut cfg = load_config(config)?;
+    // What `run` would use, the ground station's settings included.
+    let mut cfg =
+        crate::config::overrides::Overrides::applied_from_state_dir(&load_config(config)?)?;
     if let Some(c) = connect {
         cfg.link.connect = c;
     }

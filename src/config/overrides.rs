@@ -346,6 +346,18 @@ impl Overrides {
         )
     }
 
+    /// `cfg` as `run` starts with it: the overrides of its `state.dir`
+    /// laid over it (none without one).
+    ///
+    /// # Errors
+    /// The overrides file cannot be read, or holds a bad value.
+    pub fn applied_from_state_dir(cfg: &Config) -> Result<Config, ConfigLoadError> {
+        match &cfg.state.dir {
+            Some(dir) => Overrides::load(dir)?.apply(cfg, &Overrides::path_in(dir)),
+            None => Ok(cfg.clone()),
+        }
+    }
+
     /// Where the overrides of the state directory `dir` are kept.
     pub fn path_in(dir: &Path) -> PathBuf {
         dir.join(OVERRIDES_FILE)
@@ -442,6 +454,23 @@ mod tests {
         assert_eq!(cfg.output.rate_hz, 5.0);
         assert_eq!(cfg.output.send, super::super::SendPolicy::Always);
         assert_eq!(cfg.output.carry, base.output.carry);
+    }
+
+    #[test]
+    fn the_state_dirs_overrides_are_what_run_and_check_start_with() {
+        let d = tempfile::tempdir().unwrap();
+        let mut cfg = Config::default();
+        assert_eq!(Overrides::applied_from_state_dir(&cfg).unwrap(), cfg);
+        cfg.state.dir = Some(d.path().to_owned());
+        // A state dir without overrides changes nothing.
+        assert_eq!(Overrides::applied_from_state_dir(&cfg).unwrap(), cfg);
+        std::fs::write(
+            Overrides::path_in(d.path()),
+            "[output]\nswitch_source_set = true\n",
+        )
+        .unwrap();
+        let c = Overrides::applied_from_state_dir(&cfg).unwrap();
+        assert!(c.output.switch_source_set && !cfg.output.switch_source_set);
     }
 
     #[test]
