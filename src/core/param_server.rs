@@ -313,4 +313,39 @@ mod tests {
         s.on_message(&read("", i as i16), OURS, Firmware::ArduPilot, &mut out);
         assert_eq!(values(&out)[0].param_value, 2.0);
     }
+
+    fn any_type() -> impl proptest::strategy::Strategy<Value = MavParamType> {
+        use proptest::prelude::*;
+        prop_oneof![
+            Just(MavParamType::MAV_PARAM_TYPE_UINT8),
+            Just(MavParamType::MAV_PARAM_TYPE_INT8),
+            Just(MavParamType::MAV_PARAM_TYPE_INT16),
+            Just(MavParamType::MAV_PARAM_TYPE_UINT32),
+            Just(MavParamType::MAV_PARAM_TYPE_INT32),
+            Just(MavParamType::MAV_PARAM_TYPE_REAL32),
+            Just(MavParamType::MAV_PARAM_TYPE_REAL64),
+        ]
+    }
+
+    proptest::proptest! {
+        /// Any PARAM_SET (every bit pattern of the value, any type, either
+        /// encoding) leaves a config that validates, answers with one
+        /// PARAM_VALUE, and never panics.
+        #[test]
+        fn any_set_leaves_a_valid_config_and_one_answer(
+            index in 0..SETTINGS.len(),
+            bits in proptest::prelude::any::<u32>(),
+            t in any_type(),
+            px4 in proptest::prelude::any::<bool>(),
+        ) {
+            let mut s = server();
+            let firmware = if px4 { Firmware::Px4 } else { Firmware::ArduPilot };
+            let mut out = Vec::new();
+            let msg = set(SETTINGS[index].name, f32::from_bits(bits), t, (1, 197));
+            let accepted = s.on_message(&msg, OURS, firmware, &mut out);
+            proptest::prop_assert!(s.stored().validate().is_ok());
+            proptest::prop_assert_eq!(values(&out).len(), 1);
+            proptest::prop_assert_eq!(accepted.is_some(), s.take_unsaved().is_some());
+        }
+    }
 }
