@@ -47,7 +47,8 @@
 //!   one `LiveCore`, which `run` and replay both drive), [`core::param_server`] (the
 //!   parameter protocol for our settings), [`core::state`] (the saved state's type and
 //!   JSON).
-//! - [`live`]: the live bridge (`magbridge run`) on tokio: links, reconnects, signals;
+//! - [`live`]: the live bridge (`magbridge run`) on tokio: links (a URL, or
+//!   [`live::memory`] for tests on paused time), reconnects, signals;
 //!   [`live::check`] (`magbridge check` over the link), [`live::store`] (the state file
 //!   and the one atomic writer), [`live::signing`] (MAVLink 2 signing).
 //! - [`replay`]: a tlog through the core, scored against truth; [`replay::evaluate`]

@@ -49,12 +49,39 @@ pub(crate) async fn connect(url: &str) -> std::io::Result<Conn> {
     Ok(c)
 }
 
+/// Opens the connection to the autopilot, at the start and at every
+/// reconnect: a URL, or a link in memory ([`super::memory`]) for tests.
+pub trait Connector: Send + Sync + 'static {
+    type Conn: AsyncMavConnection<MavMessage> + Send + Sync + 'static;
+
+    fn connect(&self) -> impl std::future::Future<Output = std::io::Result<Self::Conn>> + Send;
+
+    /// What the log calls it.
+    fn name(&self) -> &str;
+}
+
+/// A connection URL as the `mavlink` crate spells it.
+#[derive(Debug, Clone)]
+pub struct Url(pub String);
+
+impl Connector for Url {
+    type Conn = Conn;
+
+    async fn connect(&self) -> std::io::Result<Conn> {
+        connect(&self.0).await
+    }
+
+    fn name(&self) -> &str {
+        &self.0
+    }
+}
+
 const BACKOFF_MIN: Duration = Duration::from_millis(250);
 const BACKOFF_MAX: Duration = Duration::from_secs(5);
 
 /// Receives until the transport fails; returns why.
-async fn read_loop(
-    conn: Arc<Conn>,
+async fn read_loop<C: AsyncMavConnection<MavMessage>>(
+    conn: Arc<C>,
     clock: Clock,
     tx: mpsc::Sender<Inbound>,
     signing: Option<Arc<LinkSigning>>,
@@ -87,8 +114,8 @@ async fn read_loop(
 /// [`read_loop`] with the signature check: raw packets, checked before they
 /// are decoded. (The crate frames raw packets of known ids only, so what the
 /// other loop counts as malformed is skipped here without a count.)
-async fn read_loop_signed(
-    conn: Arc<Conn>,
+async fn read_loop_signed<C: AsyncMavConnection<MavMessage>>(
+    conn: Arc<C>,
     clock: Clock,
     tx: mpsc::Sender<Inbound>,
     signing: &LinkSigning,
@@ -132,8 +159,8 @@ async fn read_loop_signed(
 }
 
 /// Sends until the transport fails; returns why.
-async fn write_loop(
-    conn: &Conn,
+async fn write_loop<C: AsyncMavConnection<MavMessage>>(
+    conn: &C,
     rx: &mut mpsc::Receiver<Outgoing>,
     signing: Option<&LinkSigning>,
 ) -> String {
@@ -156,9 +183,9 @@ async fn write_loop(
 
 /// Owns the connection: serves it until it fails, then reconnects with
 /// backoff, forever (it never exits on its own; `run` aborts it).
-pub(super) async fn drive_link(
-    url: String,
-    first: Conn,
+pub(super) async fn drive_link<K: Connector>(
+    link: K,
+    first: K::Conn,
     clock: Clock,
     tx: mpsc::Sender<Inbound>,
     mut rx: mpsc::Receiver<Outgoing>,
@@ -172,7 +199,7 @@ pub(super) async fn drive_link(
             None => {
                 tokio::time::sleep(backoff).await;
                 backoff = (backoff * 2).min(BACKOFF_MAX);
-                match connect(&url).await {
+                match link.connect().await {
                     Ok(c) => {
                         if tx.send(Inbound::Up).await.is_err() {
                             return;
@@ -180,7 +207,7 @@ pub(super) async fn drive_link(
                         c
                     }
                     Err(e) => {
-                        tracing::debug!("{url}: reconnect failed: {e}");
+                        tracing::debug!("{}: reconnect failed: {e}", link.name());
                         continue;
                     }
                 }
@@ -196,7 +223,7 @@ pub(super) async fn drive_link(
         )));
         let why = tokio::select! {
             r = &mut reader.0 => r.unwrap_or_else(|e| e.to_string()),
-            w = write_loop(&c, &mut rx, signing.as_deref()) => w,
+            w = write_loop(&*c, &mut rx, signing.as_deref()) => w,
         };
         drop(reader);
         if tx.is_closed() {

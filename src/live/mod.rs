@@ -8,6 +8,7 @@
 //! the whole program against a stand-in autopilot ([`standin`]).
 
 pub mod check;
+pub mod memory;
 pub mod signing;
 pub mod store;
 
@@ -27,6 +28,7 @@ use crate::config::Config;
 use crate::core::bridge::Outgoing;
 use crate::core::state::StateError;
 use link::{drive_link, Inbound, TaskGuard};
+pub use link::{Connector, Url};
 use saver::{Saver, Throttle};
 use signing::{LinkSigning, SigningError};
 use store::StateStore;
@@ -125,6 +127,20 @@ pub async fn run_with_store(
         url: url.to_owned(),
         reason,
     })?;
+    run_on(cfg, Url(url.to_owned()), store, shutdown).await
+}
+
+/// [`run_with_store`] on a link already chosen: what [`run`] opens from a
+/// URL, or a link in memory ([`memory`]) for a test on paused time.
+///
+/// # Errors
+/// As [`run`], but for the URL.
+pub async fn run_on<K: Connector>(
+    cfg: Config,
+    link: K,
+    store: Option<StateStore>,
+    shutdown: impl Future<Output = ()>,
+) -> Result<RunSummary, LiveError> {
     // What the ground station set lies over the config file.
     let overrides = match &store {
         Some(s) => Overrides::load(s.dir())?,
@@ -153,21 +169,16 @@ pub async fn run_with_store(
             }
         );
     }
-    let first = connect(url).await.map_err(|reason| LiveError::Connect {
-        url: url.to_owned(),
+    let first = link.connect().await.map_err(|reason| LiveError::Connect {
+        url: link.name().to_owned(),
         reason,
     })?;
-    tracing::info!("{url}: link open");
+    tracing::info!("{}: link open", link.name());
     let clock = Clock::start();
     let (in_tx, mut in_rx) = mpsc::channel::<Inbound>(1024);
     let (out_tx, out_rx) = mpsc::channel::<Outgoing>(256);
     let _link = TaskGuard(tokio::spawn(drive_link(
-        url.to_owned(),
-        first,
-        clock,
-        in_tx,
-        out_rx,
-        signing,
+        link, first, clock, in_tx, out_rx, signing,
     )));
 
     let mut saver = match store {

@@ -227,3 +227,107 @@ fn sigterm_exits_0_within_2_s() {
         std::thread::sleep(Duration::from_millis(20));
     }
 }
+
+/// `run` on a link in memory, in paused time: thirty seconds of a rover's
+/// heartbeats and then silence pass in no wall time, and the duties keep
+/// their clocks (a heartbeat a second, the stream requests with their
+/// retries and fallback, the silence noticed, the parameter list answered).
+#[tokio::test(start_paused = true)]
+// REQUEST_DATA_STREAM is deprecated in the XML; it is the fallback looked for.
+#[allow(deprecated)]
+async fn on_a_memory_link_in_paused_time_the_duties_keep_their_clocks() {
+    use magbridge::live::memory;
+    use mavlink::dialects::ardupilotmega::{
+        MavAutopilot, MavCmd, MavMessage, MavType, HEARTBEAT_DATA, PARAM_REQUEST_LIST_DATA,
+    };
+    use mavlink::MavHeader;
+
+    let (link, mut peer) = memory::pair();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let run = tokio::spawn(magbridge::live::run_on(
+        Config::embedded(),
+        link,
+        None,
+        async {
+            let _ = stop_rx.await;
+        },
+    ));
+    let autopilot = MavHeader {
+        system_id: 1,
+        component_id: 1,
+        sequence: 0,
+    };
+    let heartbeat = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        mavtype: MavType::MAV_TYPE_GROUND_ROVER,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+        ..Default::default()
+    });
+    let wall = std::time::Instant::now();
+    for k in 0..20 {
+        peer.tx.send((autopilot, heartbeat.clone())).await.unwrap();
+        if k == 5 {
+            let gcs = MavHeader {
+                system_id: 255,
+                component_id: 190,
+                sequence: 0,
+            };
+            let list = MavMessage::PARAM_REQUEST_LIST(PARAM_REQUEST_LIST_DATA {
+                target_system: 1,
+                target_component: 0,
+            });
+            peer.tx.send((gcs, list)).await.unwrap();
+        }
+        tokio::time::sleep(Duration::from_secs(1)).await;
+    }
+    tokio::time::sleep(Duration::from_secs(10)).await;
+    stop_tx.send(()).unwrap();
+    let summary = run.await.unwrap().unwrap();
+    assert!(
+        wall.elapsed() < Duration::from_secs(5),
+        "{:?}",
+        wall.elapsed()
+    );
+
+    let mut sent = Vec::new();
+    while let Ok(p) = peer.rx.try_recv() {
+        sent.push(p);
+    }
+    let ours = |h: &MavHeader| h.system_id == 1 && h.component_id == 197;
+    assert!(sent.iter().all(|(h, _)| ours(h)), "all from 1/197");
+    let heartbeats = sent
+        .iter()
+        .filter(|(_, m)| matches!(m, MavMessage::HEARTBEAT(_)))
+        .count();
+    assert!(
+        (30..=31).contains(&heartbeats),
+        "{heartbeats} heartbeats in 30 s"
+    );
+    let intervals: Vec<u32> = sent
+        .iter()
+        .filter_map(|(_, m)| match m {
+            MavMessage::COMMAND_LONG(c) if c.command == MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
+                Some(c.param1 as u32)
+            }
+            _ => None,
+        })
+        .collect();
+    // Unanswered: each of the four asked three times, then the old request.
+    assert_eq!(intervals.len(), 12, "{intervals:?}");
+    for id in [27, 30, 24, 1] {
+        assert_eq!(
+            intervals.iter().filter(|&&i| i == id).count(),
+            3,
+            "{intervals:?}"
+        );
+    }
+    assert!(sent
+        .iter()
+        .any(|(_, m)| matches!(m, MavMessage::REQUEST_DATA_STREAM(_))));
+    let values = sent
+        .iter()
+        .filter(|(_, m)| matches!(m, MavMessage::PARAM_VALUE(_)))
+        .count();
+    assert_eq!(values, magbridge::config::overrides::SETTINGS.len());
+    assert_eq!(summary.link.silences, 1);
+    assert_eq!(summary.link.received, 21);
+}
