@@ -27,8 +27,11 @@ use crate::estimator::angle;
 /// `cos θ` is floored here (pitch ±80°): closer to vertical, yaw is not defined.
 const MIN_COS_PITCH: f64 = 0.17;
 /// A reference or an increment may reach this far past the last gyro sample,
-/// extrapolated with the last rate.
-const MAX_EXTRAPOLATION_S: f64 = 0.1;
+/// extrapolated with the last rate: RAW_IMU may come at a few hertz (the
+/// stream rate a ground station asked for, in a log), and a heading carried
+/// by a gyro sample 250 ms old but stopped 100 ms past it lags a vehicle
+/// turning at 15°/s by 2°.
+const MAX_EXTRAPOLATION_S: f64 = 0.5;
 const MIN_REFERENCE_VARIANCE_RAD2: f64 = 1e-8;
 const MIN_VARIANCE: f64 = 1e-16;
 /// Whatever the input rate, the history holds at most this many samples.

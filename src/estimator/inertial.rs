@@ -43,8 +43,8 @@ const OWN_TILT_DOUBT: f64 = 4.0;
 /// of GPS loss in a turn; a drift must be seen that soon.
 const OUTAGE_GAP_MEMORY_S: f64 = 3.0;
 /// The increment the gyro may be asked for past its last sample (it
-/// extrapolates with the last rate that far).
-const MAX_CARRY_AHEAD_S: f64 = 0.1;
+/// extrapolates with the last rate that far; see the gyro's own limit).
+const MAX_CARRY_AHEAD_S: f64 = 0.5;
 /// How far back the gyro's increments reach: past the oldest magnetometer
 /// sample waiting for its attitude and the base track's anchor (moved up
 /// every 20 s).

@@ -291,3 +291,48 @@ fn given_an_autopilot_that_follows_what_we_send_when_gps_is_lost_then_the_sent_h
     assert!(f2 <= f1 + 0.3, "{f1} -> {f2}");
     assert!(f2 <= a2 + 0.1 && f1 <= a1 + 0.1, "{f1} {f2} vs {a1} {a2}");
 }
+
+/// RAW_IMU at a few hertz and stamped behind ATTITUDE's clock, as in SITL's
+/// logs streamed at 4 Hz: without GPS the gyro carries the heading to the
+/// time it is sent, a quarter of a second and more past its last sample,
+/// and a turning vehicle's heading must not lag by the turn over that time.
+#[test]
+fn given_raw_imu_at_4_hz_when_the_gyro_carries_the_heading_through_turns_then_it_keeps_up() {
+    let recs = simulated(Scenario::Figure8, 600.0, vec![(420.0, 600.0)]);
+    let cfg = Config::default();
+    // One RAW_IMU in 2.5 (10 Hz to 4 Hz), the rest of the stream as it was.
+    let (mut k, mut j) = (0u32, 0u32);
+    let thinned: Vec<Record> = recs
+        .iter()
+        .filter(|(_, _, m)| match m {
+            MavMessage::RAW_IMU(_) => {
+                k += 2;
+                k % 5 < 2
+            }
+            MavMessage::ATTITUDE(_) => {
+                j += 2;
+                (j + 3) % 5 < 2
+            }
+            _ => true,
+        })
+        .cloned()
+        .map(|(t, h, mut m)| {
+            // Stamped 200 ms before ATTITUDE's clock, as in SITL's logs at 4 Hz.
+            if let MavMessage::RAW_IMU(r) = &mut m {
+                r.time_usec = r.time_usec.saturating_sub(200_000);
+            }
+            (t, h, m)
+        })
+        .collect();
+    let (full, _, _) = play(&recs, &cfg, |_, _, _| {});
+    let (slow, _, _) = play(&thinned, &cfg, |_, _, _| {});
+    let t0 = full.sent.iter().find(|s| !s.2).map_or(0.0, |s| s.0);
+    let (f, nf) = full.sent_rms_deg(t0, 1e9);
+    let (s, ns) = slow.sent_rms_deg(t0, 1e9);
+    println!("outage, sent RMS: RAW_IMU at 10 Hz {f:.2}° (n = {nf}), at 4 Hz {s:.2}° (n = {ns})");
+    assert!(nf > 1500 && ns > 1200, "{nf} {ns}");
+    // Carried only 100 ms past the gyro's last sample, it was 4.96° here;
+    // the rest of the gap to 10 Hz is the delay estimate, which RAW_IMU's
+    // early stamp misleads.
+    assert!(s < 2.5, "{s:.2}° at 4 Hz against {f:.2}° at 10 Hz");
+}
