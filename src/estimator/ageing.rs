@@ -13,6 +13,11 @@
 //! from the last seconds are the same for both copies and cancel; what is
 //! left is what one more period without training costs (a random walk's
 //! variance grows linearly with time, and so does this estimate's use).
+//!
+//! A model still converging makes its older copy worse than the younger one
+//! without anything having drifted. Training starts where readiness has
+//! settled, when the model is still learning fast; so the first copy is
+//! frozen a period after the first sample, not at it.
 
 use std::collections::VecDeque;
 
@@ -28,6 +33,8 @@ const COPIES: usize = 3;
 
 #[derive(Default)]
 pub struct Ageing {
+    /// The first sample's time: copies are frozen from a period after it.
+    started_s: Option<f64>,
     /// Frozen copies and when they were frozen, youngest first.
     copies: VecDeque<(Box<dyn Compensator>, f64)>,
     last_t_s: Option<f64>,
@@ -61,6 +68,19 @@ impl Ageing {
     ) {
         if !t_s.is_finite() {
             return;
+        }
+        match self.started_s {
+            Some(t0) if t_s >= t0 => {
+                if t_s - t0 < PERIOD_S {
+                    return;
+                }
+            }
+            // The first sample, or time went back (a new log): start again.
+            _ => {
+                *self = Ageing::default();
+                self.started_s = Some(t_s);
+                return;
+            }
         }
         match self.copies.front() {
             // Time went back (a new log): start again.
@@ -162,6 +182,33 @@ mod tests {
             model.train(&x, reference);
         }
         a.rate_rad2_s().unwrap()
+    }
+
+    /// A model that learns a constant 10° offset with a time constant of
+    /// 10 s (at 10 Hz), nothing drifting, the ageing measured over the first
+    /// five minutes of training: what a two-minute outage would add to the
+    /// error, degrees.
+    fn outage_sigma_after_converging() -> f64 {
+        let mut model = Offset(0.0);
+        let mut a = Ageing::default();
+        let truth = 10f64.to_radians();
+        for k in 0..3000 {
+            let t = k as f64 * 0.1;
+            let x = input(t, angle::wrap_pi(k as f64 * 0.01));
+            let reference = angle::wrap_pi(x.raw_heading_rad + truth);
+            a.on_trained(t, &x, reference, &model);
+            model.0 += 0.01 * (truth - model.0);
+        }
+        (a.rate_rad2_s().unwrap() * 120.0).sqrt().to_degrees()
+    }
+
+    #[test]
+    fn a_model_converging_is_not_taken_for_one_that_ages() {
+        // A copy frozen at the first sample is 10° off, the next one
+        // 10° · e^(−6) = 0.02°: from them the outage σ would grow by 15°.
+        // Frozen a period later, the copies are all nearly right.
+        let sigma = outage_sigma_after_converging();
+        assert!(sigma < 0.1, "{sigma}°");
     }
 
     #[test]
