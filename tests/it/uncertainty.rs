@@ -3,10 +3,13 @@
 //! returns), three seeds per scenario, the default model.
 //!
 //! The band aimed at is 60–80 % of sent headings within 1σ and ≥ 93 % within
-//! 2σ. The copter survey meets the 2σ target and is asserted at it; the car
-//! loop misses both: its outage error is a heading-dependent bias that the
-//! errors seen while training do not show, so its bounds below guard the
-//! measured level and are not the target.
+//! 2σ. Every scenario is asserted at the 2σ target. At 1σ the copter survey
+//! is asserted in the band; the car loop, the figure-8 and the plane orbit
+//! are more cautious than that (85 %, 80 %, 99 % on these seeds), and their
+//! bounds guard the measured level, not the target: training measures the
+//! fused heading against the autopilot's yaw, whose own noise the fusion
+//! averages away, while on the copter the reference shares the compass's
+//! error and the same measure is about right.
 
 use crate::common;
 
@@ -56,26 +59,38 @@ fn coverage(scenario: Scenario) -> (f64, f64, f64, f64) {
     )
 }
 
-#[test]
-fn copter_survey_meets_the_2_sigma_target_and_is_not_far_off_at_1_sigma() {
-    let (c1, c2, early, late) = coverage(Scenario::CopterSurvey);
-    eprintln!("copter: within 1σ {c1:.3}, 2σ {c2:.3}; σ {early:.2}° → {late:.2}°");
-    assert!(c2 >= 0.93, "within 2σ {c2:.3}");
-    assert!((0.60..=0.85).contains(&c1), "within 1σ {c1:.3}");
+/// Asserts the 2σ target, the share within 1σ, and that σ grows through
+/// the outage.
+fn assert_coverage(scenario: Scenario, within_1_sigma: std::ops::RangeInclusive<f64>) {
+    let (c1, c2, early, late) = coverage(scenario);
+    eprintln!("{scenario:?}: within 1σ {c1:.3}, 2σ {c2:.3}; σ {early:.2}° → {late:.2}°");
+    assert!(c2 >= 0.93, "{scenario:?}: within 2σ {c2:.3}");
+    assert!(
+        within_1_sigma.contains(&c1),
+        "{scenario:?}: within 1σ {c1:.3}, not in {within_1_sigma:?}"
+    );
     assert!(
         late > early,
-        "σ does not grow through the outage: {early}° → {late}°"
+        "{scenario:?}: σ does not grow through the outage: {early}° → {late}°"
     );
 }
 
 #[test]
-fn car_loop_uncertainty_stays_at_its_measured_level() {
-    let (c1, c2, early, late) = coverage(Scenario::CarLoop);
-    eprintln!("car: within 1σ {c1:.3}, 2σ {c2:.3}; σ {early:.2}° → {late:.2}°");
-    assert!(c2 >= 0.75, "within 2σ {c2:.3}");
-    assert!(c1 >= 0.45, "within 1σ {c1:.3}");
-    assert!(
-        late > early,
-        "σ does not grow through the outage: {early}° → {late}°"
-    );
+fn copter_survey_uncertainty_is_in_the_band() {
+    assert_coverage(Scenario::CopterSurvey, 0.60..=0.80);
+}
+
+#[test]
+fn car_loop_uncertainty_meets_the_2_sigma_target() {
+    assert_coverage(Scenario::CarLoop, 0.60..=0.90);
+}
+
+#[test]
+fn figure8_uncertainty_meets_the_2_sigma_target() {
+    assert_coverage(Scenario::Figure8, 0.60..=0.85);
+}
+
+#[test]
+fn plane_orbit_uncertainty_meets_the_2_sigma_target() {
+    assert_coverage(Scenario::PlaneOrbit, 0.60..=1.0);
 }
