@@ -24,9 +24,8 @@ use crate::estimator::compensator::Estimate;
 /// averages their noise and heading-dependent residuals over τ, and
 /// follows a constant drift without lag.
 ///
-/// Variance: the model's own per-sample variance, averaged with the same
-/// weights as the samples' headings (one uncertain sample among certain
-/// ones moves neither much), scaled by how much the fusion lowers the error. While training, the offset is the fused output's
+/// Variance: the model's own per-sample variance, scaled by how much the
+/// fusion lowers the error. While training, the offset is the fused output's
 /// error against the reference and `z` the per-sample one; their mean
 /// squares over the last `VARIANCE_WINDOW_S` give the ratio (scored once the
 /// model is ready). Since the last training sample the variance grows at the
@@ -141,15 +140,12 @@ impl HeadingFusion {
                 let a = alpha.min(alpha_tau);
                 let beta = 0.1 * a * a / (2.0 - a);
                 self.offset_rad = Some(angle::wrap_pi(predicted + alpha * nu));
-                // The samples' variance, averaged as their headings are.
-                self.variance_rad2 += alpha * (est.variance_rad2 - self.variance_rad2);
                 self.rate_rad_s =
                     (self.rate_rad_s + beta * nu / dt).clamp(-MAX_DRIFT_RAD_S, MAX_DRIFT_RAD_S);
             }
             Some(_) if self.tau_s > 0.0 => {}
             _ => {
                 self.offset_rad = Some(z);
-                self.variance_rad2 = est.variance_rad2;
                 self.rate_rad_s = 0.0;
                 self.weight_sum =
                     1.0 / (est.variance_rad2 + extra_variance_rad2.max(0.0)).max(1e-12);
@@ -177,10 +173,8 @@ impl HeadingFusion {
             0.0
         };
         self.extra_variance_rad2 = extra_variance_rad2.max(kept);
-        if self.tau_s <= 0.0 {
-            self.variance_rad2 = est.variance_rad2;
-        }
         self.last_t_s = self.last_t_s.max(t_s);
+        self.variance_rad2 = est.variance_rad2;
     }
 
     pub fn reset(&mut self) {
@@ -262,39 +256,6 @@ mod tests {
         // Without fusion each sample is carried alone: jumps of the noise.
         let (step0, _) = fused_run(0.0, 40.0);
         assert!(step0 > step, "tau 0: {step0}° vs {step}°");
-    }
-
-    #[test]
-    fn one_uncertain_sample_does_not_make_the_fused_heading_uncertain() {
-        let mut f = HeadingFusion::new(15.0);
-        let est = |variance_deg: f64| Estimate {
-            heading_rad: 1.0,
-            variance_rad2: variance_deg.to_radians().powi(2),
-        };
-        for k in 0..600 {
-            f.update(k as f64 * 0.1, &est(0.5), 1.0, false, true, 0.0);
-        }
-        let (_, before) = f.heading(59.95, 1.0).unwrap();
-        // A sample 10 times less certain counts for a hundredth of one in
-        // the mean, and as little in its variance.
-        f.update(60.0, &est(5.0), 1.0, false, true, 0.0);
-        let (_, after) = f.heading(60.0, 1.0).unwrap();
-        assert!(
-            after < 1.1 * before,
-            "σ {}° → {}°",
-            before.sqrt().to_degrees(),
-            after.sqrt().to_degrees()
-        );
-        // And as many uncertain samples as τ holds make it so.
-        for k in 1..600 {
-            f.update(60.0 + k as f64 * 0.1, &est(5.0), 1.0, false, true, 0.0);
-        }
-        let (_, later) = f.heading(120.0, 1.0).unwrap();
-        assert!(
-            later > 10.0 * before,
-            "σ {}° after a minute",
-            later.sqrt().to_degrees()
-        );
     }
 
     #[test]
