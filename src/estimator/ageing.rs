@@ -205,7 +205,7 @@ mod tests {
     #[test]
     fn a_model_converging_is_not_taken_for_one_that_ages() {
         // A copy frozen at the first sample is 10° off, the next one
-        // 10° · e^(−6) = 0.02°: from them the outage σ would grow by 15°.
+        // 10° · e^(−6) = 0.02°: from them the outage σ grew by 8°.
         // Frozen a period later, the copies are all nearly right.
         let sigma = outage_sigma_after_converging();
         assert!(sigma < 0.1, "{sigma}°");
