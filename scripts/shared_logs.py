@@ -7,7 +7,8 @@ replay report gives raw and compensated heading errors in that window.
 With --bundled, the logs in sitl-logs/ are replayed as they are (no
 distortion), last third masked likewise: the README's table for them.
 
-usage: python3 scripts/shared_logs.py [--bundled | SHARED_LOGS_DIR]   (after cargo build --release)
+usage: python3 scripts/shared_logs.py [--config FILE] [--bundled | SHARED_LOGS_DIR]
+       (after cargo build --release; --config: replay with that configuration)
 """
 import glob
 import json
@@ -22,9 +23,12 @@ HARD = "80,-60,40"
 SOFT = "1.06,0.04,0.02;0.04,0.95,-0.03;0.02,-0.03,1.01"
 
 
+CONFIG = []
+
+
 def replay(log, tmp, outage=None):
     rep = os.path.join(tmp, "r.json")
-    cmd = [BIN, "replay", log, "--report", rep]
+    cmd = [BIN, "replay", log, "--report", rep] + CONFIG
     if outage:
         cmd += ["--outage", "%.1f:%.1f" % outage]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -36,12 +40,16 @@ def fmt(v):
 
 
 def main():
-    bundled = sys.argv[1:] == ["--bundled"]
+    args = sys.argv[1:]
+    if args[:1] == ["--config"] and len(args) >= 2:
+        CONFIG.extend(["--config", os.path.abspath(args[1])])
+        args = args[2:]
+    bundled = args == ["--bundled"]
     if bundled:
         shared = os.path.join(ROOT, "sitl-logs")
         logs = sorted(glob.glob(os.path.join(shared, "*.tlog")))
     else:
-        shared = sys.argv[1] if len(sys.argv) > 1 else os.path.join(ROOT, "..", "shared", "logs")
+        shared = args[0] if args else os.path.join(ROOT, "..", "shared", "logs")
         logs = sorted(glob.glob(os.path.join(shared, "sitl", "*.tlog"))) + sorted(
             glob.glob(os.path.join(shared, "real", "*.tlog"))
         )
