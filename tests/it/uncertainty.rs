@@ -14,7 +14,9 @@
 use crate::common;
 
 use magbridge::config::{Config, SendPolicy};
-use magbridge::sim::{Scenario, SimOptions};
+use magbridge::sim::{
+    AutopilotKind, Scenario, SimOptions, ARDUPILOT_MAG_DELAY_MS, ARDUPILOT_MAG_RATE_HZ,
+};
 
 const OUTAGE: (f64, f64) = (360.0, 480.0);
 
@@ -22,6 +24,11 @@ const OUTAGE: (f64, f64) = (360.0, 480.0);
 /// GPS is not trusted yet), pooled over the seeds; and the mean σ over the
 /// first and the last 30 s of the outage.
 fn coverage(scenario: Scenario) -> (f64, f64, f64, f64) {
+    coverage_of(scenario, SimOptions::default())
+}
+
+/// [`coverage`] of a simulation that differs from the defaults as `base` does.
+fn coverage_of(scenario: Scenario, base: SimOptions) -> (f64, f64, f64, f64) {
     let (mut n, mut in1, mut in2) = (0usize, 0usize, 0usize);
     let (mut early, mut late) = (Vec::new(), Vec::new());
     for seed in [31, 32, 33] {
@@ -31,7 +38,7 @@ fn coverage(scenario: Scenario) -> (f64, f64, f64, f64) {
             seed,
             outages: vec![OUTAGE],
             anomalies: vec![],
-            ..Default::default()
+            ..base.clone()
         };
         // The outage's headings are scored: with "auto" an ArduPilot also gets
         // them while GPS is good, which EKF3 does not fuse on set 1.
@@ -93,4 +100,30 @@ fn figure8_uncertainty_meets_the_2_sigma_target() {
 #[test]
 fn plane_orbit_uncertainty_meets_the_2_sigma_target() {
     assert_coverage(Scenario::PlaneOrbit, 0.60..=1.0);
+}
+
+/// Unlike the defaults: ATTITUDE from the EKF3-like autopilot (the compass's
+/// error as far as manoeuvring leaves it in the reference, roll and pitch
+/// drifting without GPS) and ArduPilot's compass timing (a fresh field at
+/// 10 Hz, 100 ms older than RAW_IMU's time). The 2σ target holds on every
+/// scenario (95–100 % on these seeds); within 1σ it is cautious (88–96 %).
+#[test]
+fn with_an_ekf3_reference_and_ardupilots_compass_timing_the_2_sigma_target_holds() {
+    for scenario in [
+        Scenario::CarLoop,
+        Scenario::CopterSurvey,
+        Scenario::Figure8,
+        Scenario::PlaneOrbit,
+    ] {
+        let base = SimOptions {
+            autopilot: AutopilotKind::Ekf3,
+            mag_rate_hz: Some(ARDUPILOT_MAG_RATE_HZ),
+            mag_delay_ms: ARDUPILOT_MAG_DELAY_MS,
+            ..SimOptions::default()
+        };
+        let (c1, c2, early, late) = coverage_of(scenario, base);
+        eprintln!("{scenario:?}, EKF3: within 1σ {c1:.3}, 2σ {c2:.3}; σ {early:.2}° → {late:.2}°");
+        assert!(c2 >= 0.93, "{scenario:?}: within 2σ {c2:.3}");
+        assert!(c1 >= 0.60, "{scenario:?}: within 1σ {c1:.3}");
+    }
 }
