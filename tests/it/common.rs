@@ -54,9 +54,18 @@ impl Recorder {
 
 /// Simulates `opts` and plays it through a bridge built from `cfg`.
 pub fn play(opts: &SimOptions, cfg: &Config) -> (Recorder, Counters) {
+    play_log(&simulated(opts), cfg)
+}
+
+/// The simulated run as a tlog.
+pub fn simulated(opts: &SimOptions) -> Vec<u8> {
     let mut w = TlogWriter::new(Vec::new());
     simulate(opts, &mut w).unwrap();
-    let bytes = w.finish().unwrap();
+    w.finish().unwrap()
+}
+
+/// A tlog through the core, every event recorded.
+pub fn play_log(bytes: &[u8], cfg: &Config) -> (Recorder, Counters) {
     let mut bridge = Bridge::new(cfg);
     let (mut rec, mut out) = (Recorder::default(), Vec::new());
     let mut first = None;

@@ -10,6 +10,9 @@
 //! fused heading against the autopilot's yaw, whose own noise the fusion
 //! averages away, while on the copter the reference shares the compass's
 //! error and the same measure is about right.
+//!
+//! Two cases unlike the simulator's defaults are held to the 2σ target too:
+//! an EKF3-like reference with ArduPilot's compass timing, and more iron.
 
 use crate::common;
 
@@ -17,6 +20,7 @@ use magbridge::config::{Config, SendPolicy};
 use magbridge::sim::{
     AutopilotKind, Scenario, SimOptions, ARDUPILOT_MAG_DELAY_MS, ARDUPILOT_MAG_RATE_HZ,
 };
+use magbridge::tlog::distort::distort;
 
 const OUTAGE: (f64, f64) = (360.0, 480.0);
 
@@ -24,11 +28,15 @@ const OUTAGE: (f64, f64) = (360.0, 480.0);
 /// GPS is not trusted yet), pooled over the seeds; and the mean σ over the
 /// first and the last 30 s of the outage.
 fn coverage(scenario: Scenario) -> (f64, f64, f64, f64) {
-    coverage_of(scenario, SimOptions::default())
+    coverage_of(scenario, SimOptions::default(), None)
 }
 
-/// [`coverage`] of a simulation that differs from the defaults as `base` does.
-fn coverage_of(scenario: Scenario, base: SimOptions) -> (f64, f64, f64, f64) {
+/// Hard iron (mG) and soft iron added to every magnetometer vector.
+type Iron = ([f64; 3], [[f64; 3]; 3]);
+
+/// [`coverage`] of a simulation that differs from the defaults as `base`
+/// does, its log distorted by `iron` on top of the simulator's own.
+fn coverage_of(scenario: Scenario, base: SimOptions, iron: Option<Iron>) -> (f64, f64, f64, f64) {
     let (mut n, mut in1, mut in2) = (0usize, 0usize, 0usize);
     let (mut early, mut late) = (Vec::new(), Vec::new());
     for seed in [31, 32, 33] {
@@ -44,7 +52,13 @@ fn coverage_of(scenario: Scenario, base: SimOptions) -> (f64, f64, f64, f64) {
         // them while GPS is good, which EKF3 does not fuse on set 1.
         let mut cfg = Config::default();
         cfg.output.send = SendPolicy::Outage;
-        let (rec, _) = common::play(&opts, &cfg);
+        let mut log = common::simulated(&opts);
+        if let Some((hard, soft)) = iron {
+            let mut distorted = Vec::new();
+            distort(&log[..], &mut distorted, hard, soft).unwrap();
+            log = distorted;
+        }
+        let (rec, _) = common::play_log(&log, &cfg);
         for (log_s, e, sigma) in rec.scored() {
             n += 1;
             in1 += usize::from(e.abs() <= sigma);
@@ -121,9 +135,38 @@ fn with_an_ekf3_reference_and_ardupilots_compass_timing_the_2_sigma_target_holds
             mag_delay_ms: ARDUPILOT_MAG_DELAY_MS,
             ..SimOptions::default()
         };
-        let (c1, c2, early, late) = coverage_of(scenario, base);
+        let (c1, c2, early, late) = coverage_of(scenario, base, None);
         eprintln!("{scenario:?}, EKF3: within 1σ {c1:.3}, 2σ {c2:.3}; σ {early:.2}° → {late:.2}°");
         assert!(c2 >= 0.93, "{scenario:?}: within 2σ {c2:.3}");
         assert!(c1 >= 0.60, "{scenario:?}: within 1σ {c1:.3}");
+    }
+}
+
+/// Unlike the defaults: hard iron of (150, −100, 80) mG and soft iron of
+/// up to 12 % on top of the simulator's own (15–80 mG horizontally, up to
+/// 6 %). The 2σ target holds on every scenario (98–100 % on these seeds);
+/// within 1σ the copter stays in the band (68 %), the others are as
+/// cautious as without it (81–99 %).
+#[test]
+fn with_more_iron_the_2_sigma_target_holds() {
+    let iron: Iron = (
+        [150.0, -100.0, 80.0],
+        [[1.12, 0.06, -0.03], [0.06, 0.90, 0.04], [-0.03, 0.04, 1.05]],
+    );
+    for scenario in [
+        Scenario::CarLoop,
+        Scenario::CopterSurvey,
+        Scenario::Figure8,
+        Scenario::PlaneOrbit,
+    ] {
+        let (c1, c2, early, late) = coverage_of(scenario, SimOptions::default(), Some(iron));
+        eprintln!(
+            "{scenario:?}, more iron: within 1σ {c1:.3}, 2σ {c2:.3}; σ {early:.2}° → {late:.2}°"
+        );
+        assert!(c2 >= 0.93, "{scenario:?}: within 2σ {c2:.3}");
+        assert!(c1 >= 0.60, "{scenario:?}: within 1σ {c1:.3}");
+        if scenario == Scenario::CopterSurvey {
+            assert!(c1 <= 0.80, "{scenario:?}: within 1σ {c1:.3}");
+        }
     }
 }
