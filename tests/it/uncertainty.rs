@@ -116,6 +116,31 @@ fn plane_orbit_uncertainty_meets_the_2_sigma_target() {
     assert_coverage(Scenario::PlaneOrbit, 0.60..=1.0);
 }
 
+/// Every scenario simulated as `base` does and distorted by `iron`: the
+/// 2σ target and at least 60 % within 1σ; each one's share within 1σ.
+fn assert_2_sigma_everywhere(
+    label: &str,
+    base: &SimOptions,
+    iron: Option<Iron>,
+) -> Vec<(Scenario, f64)> {
+    let mut within_1_sigma = Vec::new();
+    for scenario in [
+        Scenario::CarLoop,
+        Scenario::CopterSurvey,
+        Scenario::Figure8,
+        Scenario::PlaneOrbit,
+    ] {
+        let (c1, c2, early, late) = coverage_of(scenario, base.clone(), iron);
+        eprintln!(
+            "{scenario:?}, {label}: within 1σ {c1:.3}, 2σ {c2:.3}; σ {early:.2}° → {late:.2}°"
+        );
+        assert!(c2 >= 0.93, "{scenario:?}, {label}: within 2σ {c2:.3}");
+        assert!(c1 >= 0.60, "{scenario:?}, {label}: within 1σ {c1:.3}");
+        within_1_sigma.push((scenario, c1));
+    }
+    within_1_sigma
+}
+
 /// Unlike the defaults: ATTITUDE from the EKF3-like autopilot (the compass's
 /// error as far as manoeuvring leaves it in the reference, roll and pitch
 /// drifting without GPS) and ArduPilot's compass timing (a fresh field at
@@ -123,23 +148,13 @@ fn plane_orbit_uncertainty_meets_the_2_sigma_target() {
 /// scenario (95–100 % on these seeds); within 1σ it is cautious (88–96 %).
 #[test]
 fn with_an_ekf3_reference_and_ardupilots_compass_timing_the_2_sigma_target_holds() {
-    for scenario in [
-        Scenario::CarLoop,
-        Scenario::CopterSurvey,
-        Scenario::Figure8,
-        Scenario::PlaneOrbit,
-    ] {
-        let base = SimOptions {
-            autopilot: AutopilotKind::Ekf3,
-            mag_rate_hz: Some(ARDUPILOT_MAG_RATE_HZ),
-            mag_delay_ms: ARDUPILOT_MAG_DELAY_MS,
-            ..SimOptions::default()
-        };
-        let (c1, c2, early, late) = coverage_of(scenario, base, None);
-        eprintln!("{scenario:?}, EKF3: within 1σ {c1:.3}, 2σ {c2:.3}; σ {early:.2}° → {late:.2}°");
-        assert!(c2 >= 0.93, "{scenario:?}: within 2σ {c2:.3}");
-        assert!(c1 >= 0.60, "{scenario:?}: within 1σ {c1:.3}");
-    }
+    let base = SimOptions {
+        autopilot: AutopilotKind::Ekf3,
+        mag_rate_hz: Some(ARDUPILOT_MAG_RATE_HZ),
+        mag_delay_ms: ARDUPILOT_MAG_DELAY_MS,
+        ..SimOptions::default()
+    };
+    assert_2_sigma_everywhere("EKF3", &base, None);
 }
 
 /// Unlike the defaults: hard iron of (150, −100, 80) mG and soft iron of
@@ -153,20 +168,10 @@ fn with_more_iron_the_2_sigma_target_holds() {
         [150.0, -100.0, 80.0],
         [[1.12, 0.06, -0.03], [0.06, 0.90, 0.04], [-0.03, 0.04, 1.05]],
     );
-    for scenario in [
-        Scenario::CarLoop,
-        Scenario::CopterSurvey,
-        Scenario::Figure8,
-        Scenario::PlaneOrbit,
-    ] {
-        let (c1, c2, early, late) = coverage_of(scenario, SimOptions::default(), Some(iron));
-        eprintln!(
-            "{scenario:?}, more iron: within 1σ {c1:.3}, 2σ {c2:.3}; σ {early:.2}° → {late:.2}°"
-        );
-        assert!(c2 >= 0.93, "{scenario:?}: within 2σ {c2:.3}");
-        assert!(c1 >= 0.60, "{scenario:?}: within 1σ {c1:.3}");
+    let shares = assert_2_sigma_everywhere("more iron", &SimOptions::default(), Some(iron));
+    for (scenario, c1) in shares {
         if scenario == Scenario::CopterSurvey {
-            assert!(c1 <= 0.80, "{scenario:?}: within 1σ {c1:.3}");
+            assert!(c1 <= 0.80, "copter, more iron: within 1σ {c1:.3}");
         }
     }
 }
