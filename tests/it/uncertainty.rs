@@ -6,10 +6,11 @@
 //! 2σ. Every scenario is asserted at the 2σ target. At 1σ the copter survey
 //! is asserted in the band; the car loop, the figure-8 and the plane orbit
 //! are more cautious than that (85 %, 80 %, 99 % on these seeds), and their
-//! bounds guard the measured level, not the target: training measures the
-//! fused heading against the autopilot's yaw, whose own noise the fusion
-//! averages away, while on the copter the reference shares the compass's
-//! error and the same measure is about right.
+//! bounds guard the measured level, not the target. The model's share of σ
+//! is about right on those three; the ageing floor and the gyro carry's
+//! configured noise add what they do not need. The copter needs it: its
+//! reference shares the compass's bias, which no training error shows, and
+//! its model share is low by as much.
 //!
 //! Two cases unlike the simulator's defaults are held to the 2σ target too:
 //! an EKF3-like reference with ArduPilot's compass timing, and more iron.
