@@ -3,18 +3,25 @@
 //! During an outage the model is frozen while the world it learned goes on
 //! changing: hard iron drifts with temperature, a payload is switched on,
 //! and a model that was still converging is worse than it would have become.
-//! None of that shows in the innovations of a model that keeps training.
-//! So while it trains, a copy of the model is frozen every `PERIOD_S`, and
-//! the copies one to two and two to three periods old are scored on the
-//! same samples against the same reference. The growth rate of the error's
-//! variance with age is the mean over `WINDOW_S` of
-//! `(e_older² − e_younger²) / (age_older − age_younger)`. The sample's
-//! noise, the reference's own error, and what the live model has learned
-//! from the last seconds are the same for both copies and cancel; what is
-//! left is what one more period without training costs (a random walk's
-//! variance grows linearly with time, and so does this estimate's use).
+//! A model that trains also takes in what its reference gets wrong for a
+//! while: the autopilot's yaw has slow errors of its own, and where the
+//! vehicle holds one heading for a time (a survey leg) the model learns them
+//! as that heading's correction and loses them again on the next leg. None
+//! of that shows in the innovations of a model that keeps training.
 //!
-//! A model still converging makes its older copy worse than the younger one
+//! So while it trains, a copy of the model is frozen every `PERIOD_S`, and
+//! on each training sample each copy's heading is compared with the live
+//! model's: their difference, averaged over the heading fusion's time
+//! constant as the heading sent is, is what training since the copy was
+//! frozen has changed. Its mean square over `WINDOW_S`, per period of age
+//! (the copies are up to three periods old), is the error variance a model
+//! frozen that long has added: an [`AgeingCurve`]. The reference does not
+//! enter: both headings come from the same sample, so its error and the
+//! magnetometer's noise cancel. A model that absorbs and loses its
+//! reference's slow errors leg by leg differs from its copies soon and then
+//! not much more; one whose hard iron drifts, more and more.
+//!
+//! A model still converging makes its copies differ from the live model
 //! without anything having drifted. Training starts where readiness has
 //! settled, when the model is still learning fast; so the first copy is
 //! frozen a period after the first sample, not at it.
@@ -26,21 +33,67 @@ use crate::estimator::compensator::{CompInput, Compensator};
 
 /// Seconds between frozen copies.
 const PERIOD_S: f64 = 60.0;
-/// Memory of the growth rate, seconds of training.
+/// Memory of the curve, seconds of training.
 const WINDOW_S: f64 = 600.0;
-/// Copies kept: the youngest (not scored yet) and the two scored.
+/// Copies kept: ages up to three periods, about as long as an outage the
+/// curve is used for.
 const COPIES: usize = 3;
+
+/// The error variance a frozen model adds by an age, as measured at the
+/// ages its copies have had: linear from none at age 0 through the
+/// measured points (each at least the one before), and past the oldest at
+/// the slope from the origin to it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct AgeingCurve {
+    /// (mean age s, variance rad²) per period of age, youngest first;
+    /// `len` of them measured.
+    points: [(f64, f64); COPIES],
+    len: usize,
+}
+
+impl AgeingCurve {
+    /// The variance added by `age_s` seconds without training, rad².
+    pub fn variance_at(&self, age_s: f64) -> f64 {
+        if age_s.is_nan() || age_s <= 0.0 || self.len == 0 {
+            return 0.0;
+        }
+        let (mut a0, mut v0) = (0.0, 0.0);
+        for &(a1, v) in &self.points[..self.len] {
+            let v1 = v.max(v0);
+            if age_s <= a1 {
+                return v0 + (v1 - v0) * (age_s - a0) / (a1 - a0);
+            }
+            (a0, v0) = (a1, v1);
+        }
+        v0 * age_s / a0
+    }
+}
+
+/// A frozen copy, when it was frozen, and its difference from the live
+/// model averaged over the fusion's time constant, rad.
+struct Copy {
+    model: Box<dyn Compensator>,
+    frozen_s: f64,
+    mean_diff_rad: f64,
+}
+
+/// Running means, over `WINDOW_S`, of a period's age and squared difference.
+#[derive(Debug, Clone, Copy, Default)]
+struct AgeBin {
+    samples: u32,
+    age_s: f64,
+    square_rad2: f64,
+    last_t_s: f64,
+}
 
 #[derive(Default)]
 pub struct Ageing {
     /// The first sample's time: copies are frozen from a period after it.
     started_s: Option<f64>,
-    /// Frozen copies and when they were frozen, youngest first.
-    copies: VecDeque<(Box<dyn Compensator>, f64)>,
+    /// Frozen copies, youngest first.
+    copies: VecDeque<Copy>,
     last_t_s: Option<f64>,
-    samples: u32,
-    /// Growth of the error variance with age, rad²/s (may be negative until clamped).
-    rate_rad2_s: f64,
+    bins: [AgeBin; COPIES],
 }
 
 impl std::fmt::Debug for Ageing {
@@ -48,24 +101,17 @@ impl std::fmt::Debug for Ageing {
         f.debug_struct("Ageing")
             .field(
                 "frozen_at_s",
-                &self.copies.iter().map(|c| c.1).collect::<Vec<_>>(),
+                &self.copies.iter().map(|c| c.frozen_s).collect::<Vec<_>>(),
             )
-            .field("samples", &self.samples)
-            .field("rate_rad2_s", &self.rate_rad2_s)
+            .field("bins", &self.bins)
             .finish()
     }
 }
 
 impl Ageing {
-    /// A training sample `x` at `t_s` with its `reference`, the live `model`
-    /// before this sample's update.
-    pub fn on_trained(
-        &mut self,
-        t_s: f64,
-        x: &CompInput,
-        reference_rad: f64,
-        model: &dyn Compensator,
-    ) {
+    /// A training sample `x` at `t_s`, the live `model` before this
+    /// sample's update; `average_s`: the heading fusion's time constant.
+    pub fn on_trained(&mut self, t_s: f64, x: &CompInput, model: &dyn Compensator, average_s: f64) {
         if !t_s.is_finite() {
             return;
         }
@@ -84,35 +130,60 @@ impl Ageing {
         }
         match self.copies.front() {
             // Time went back (a new log): start again.
-            Some(&(_, youngest)) if t_s < youngest => *self = Ageing::default(),
-            Some(&(_, youngest)) if t_s - youngest < PERIOD_S => {}
+            Some(c) if t_s < c.frozen_s => *self = Ageing::default(),
+            Some(c) if t_s - c.frozen_s < PERIOD_S => {}
             _ => {
-                self.copies.push_front((model.frozen(), t_s));
+                self.copies.push_front(Copy {
+                    model: model.frozen(),
+                    frozen_s: t_s,
+                    mean_diff_rad: 0.0,
+                });
                 self.copies.truncate(COPIES);
             }
         }
-        if self.copies.len() < COPIES {
-            return;
-        }
-        let (older, t_older) = &self.copies[2];
-        let (younger, t_younger) = &self.copies[1];
-        let error = |m: &dyn Compensator| angle::diff(m.predict(x).heading_rad, reference_rad);
-        let (e_older, e_younger) = (error(older.as_ref()), error(younger.as_ref()));
-        let g = (e_older * e_older - e_younger * e_younger) / (t_younger - t_older);
-        if !g.is_finite() {
-            return;
-        }
         let dt = self.last_t_s.map_or(0.0, |p| (t_s - p).max(0.0));
         self.last_t_s = Some(t_s);
-        self.samples = self.samples.saturating_add(1);
-        let w = (1.0 / f64::from(self.samples)).max(1.0 - (-dt / WINDOW_S).exp());
-        self.rate_rad2_s += w * (g - self.rate_rad2_s);
+        let live = model.predict(x).heading_rad;
+        let alpha = if average_s > 0.0 {
+            1.0 - (-dt / average_s).exp()
+        } else {
+            1.0
+        };
+        for c in &mut self.copies {
+            let d = angle::diff(c.model.predict(x).heading_rad, live);
+            if !d.is_finite() {
+                continue;
+            }
+            c.mean_diff_rad += alpha * (d - c.mean_diff_rad);
+            let age = t_s - c.frozen_s;
+            let Some(bin) = self.bins.get_mut((age / PERIOD_S) as usize) else {
+                continue;
+            };
+            let dt_bin = if bin.samples == 0 {
+                0.0
+            } else {
+                (t_s - bin.last_t_s).max(0.0)
+            };
+            bin.samples = bin.samples.saturating_add(1);
+            bin.last_t_s = t_s;
+            let w = (1.0 / f64::from(bin.samples)).max(1.0 - (-dt_bin / WINDOW_S).exp());
+            bin.age_s += w * (age - bin.age_s);
+            bin.square_rad2 += w * (c.mean_diff_rad * c.mean_diff_rad - bin.square_rad2);
+        }
     }
 
-    /// The measured growth of the error variance, rad² per second of age;
-    /// `None` before anything was measured.
-    pub fn rate_rad2_s(&self) -> Option<f64> {
-        (self.samples > 0).then_some(self.rate_rad2_s.max(0.0))
+    /// What the measurement says so far; `None` before anything was measured.
+    pub fn curve(&self) -> Option<AgeingCurve> {
+        let mut curve = AgeingCurve::default();
+        for bin in self
+            .bins
+            .iter()
+            .take_while(|b| b.samples > 0 && b.age_s > 0.0)
+        {
+            curve.points[curve.len] = (bin.age_s, bin.square_rad2.max(0.0));
+            curve.len += 1;
+        }
+        (curve.len > 0).then_some(curve)
     }
 }
 
@@ -122,7 +193,8 @@ mod tests {
     use crate::estimator::compensator::{Estimate, ModelState, TrainOutcome};
 
     /// A model that has learned one offset: heading = raw + offset, trained
-    /// to the last reference at once.
+    /// towards each reference with a gain of 0.01 (a time constant of 10 s
+    /// at 10 Hz).
     #[derive(Clone)]
     struct Offset(f64);
 
@@ -138,7 +210,7 @@ mod tests {
         }
         fn train(&mut self, x: &CompInput, reference_rad: f64) -> TrainOutcome {
             let innovation_rad = angle::diff(reference_rad, self.predict(x).heading_rad);
-            self.0 = angle::diff(reference_rad, x.raw_heading_rad);
+            self.0 += 0.01 * (angle::diff(reference_rad, x.raw_heading_rad) - self.0);
             TrainOutcome {
                 innovation_rad,
                 accepted: true,
@@ -178,10 +250,10 @@ mod tests {
             let x = input(t, angle::wrap_pi(k as f64 * 0.01));
             let reference =
                 angle::wrap_pi(x.raw_heading_rad + offset + 0.5f64.to_radians() * rng.normal());
-            a.on_trained(t, &x, reference, &model);
+            a.on_trained(t, &x, &model, 15.0);
             model.train(&x, reference);
         }
-        a.rate_rad2_s().unwrap()
+        a.curve().unwrap().variance_at(120.0) / 120.0
     }
 
     /// A model that learns a constant 10° offset with a time constant of
@@ -196,10 +268,10 @@ mod tests {
             let t = k as f64 * 0.1;
             let x = input(t, angle::wrap_pi(k as f64 * 0.01));
             let reference = angle::wrap_pi(x.raw_heading_rad + truth);
-            a.on_trained(t, &x, reference, &model);
-            model.0 += 0.01 * (truth - model.0);
+            a.on_trained(t, &x, &model, 15.0);
+            model.train(&x, reference);
         }
-        (a.rate_rad2_s().unwrap() * 120.0).sqrt().to_degrees()
+        a.curve().unwrap().variance_at(120.0).sqrt().to_degrees()
     }
 
     #[test]
@@ -209,6 +281,54 @@ mod tests {
         // Frozen a period later, the copies are all nearly right.
         let sigma = outage_sigma_after_converging();
         assert!(sigma < 0.1, "{sigma}°");
+    }
+
+    /// The curve of a model that takes in its reference's slow error, a
+    /// Gauss–Markov process of `sigma` rad and 20 s, nothing else drifting:
+    /// variances at 30 s and at 150 s of age.
+    fn absorbing(sigma: f64) -> (f64, f64) {
+        let mut model = Offset(0.0);
+        let mut a = Ageing::default();
+        let mut rng = crate::estimator::rng::SplitMix64::new(5);
+        let (mut r, phi) = (0.0, (-0.1f64 / 20.0).exp());
+        for k in 0..60_000 {
+            let t = k as f64 * 0.1;
+            r = phi * r + sigma * (1.0 - phi * phi).sqrt() * rng.normal();
+            let x = input(t, angle::wrap_pi(k as f64 * 0.01));
+            let reference = angle::wrap_pi(x.raw_heading_rad + r);
+            a.on_trained(t, &x, &model, 15.0);
+            model.train(&x, reference);
+        }
+        let c = a.curve().unwrap();
+        (c.variance_at(30.0), c.variance_at(150.0))
+    }
+
+    #[test]
+    fn a_reference_error_taken_in_and_lost_again_is_counted_soon_and_not_without_end() {
+        let sigma = 0.4f64.to_radians();
+        let (soon, late) = absorbing(sigma);
+        // The model's copy of the reference's error (smoothed over its 10 s
+        // and the fusion's 15 s) decorrelates over about 20 s: a good part
+        // of it is counted by 30 s (0.31 σ² measured), and not much more
+        // later (1.25 σ² at 150 s).
+        assert!(soon > 0.2 * sigma * sigma, "{soon} vs {}", sigma * sigma);
+        assert!(late < 3.0 * sigma * sigma, "{late} vs {}", sigma * sigma);
+        assert!(late >= soon);
+    }
+
+    #[test]
+    fn the_curve_runs_from_none_through_the_points_and_on_at_the_oldest_slope() {
+        let c = AgeingCurve {
+            points: [(30.0, 3.0), (90.0, 2.0), (150.0, 6.0)],
+            len: 3,
+        };
+        assert_eq!(c.variance_at(0.0), 0.0);
+        assert!((c.variance_at(15.0) - 1.5).abs() < 1e-12);
+        // A point below the one before counts as that one.
+        assert!((c.variance_at(60.0) - 3.0).abs() < 1e-12);
+        assert!((c.variance_at(120.0) - 4.5).abs() < 1e-12);
+        assert!((c.variance_at(300.0) - 12.0).abs() < 1e-12);
+        assert_eq!(AgeingCurve::default().variance_at(100.0), 0.0);
     }
 
     #[test]

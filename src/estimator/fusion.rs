@@ -3,6 +3,7 @@
 
 #[cfg(doc)]
 use crate::estimator::ageing::Ageing;
+use crate::estimator::ageing::AgeingCurve;
 use crate::estimator::angle;
 use crate::estimator::compensator::Estimate;
 
@@ -28,8 +29,8 @@ use crate::estimator::compensator::Estimate;
 /// fusion lowers the error. While training, the offset is the fused output's
 /// error against the reference and `z` the per-sample one; their mean
 /// squares over the last `VARIANCE_WINDOW_S` give the ratio (scored once the
-/// model is ready). Since the last training sample the variance grows at the
-/// rate [`Ageing`] measured on frozen copies of the model, and at least by
+/// model is ready). Since the last training sample the variance grows as
+/// [`Ageing`] measured on frozen copies of the model, and at least by
 /// `STALE_SIGMA_RAD_PER_S` per second (iron drifts, the model does not know
 /// it).
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
@@ -48,8 +49,8 @@ pub struct HeadingFusion {
     /// Σ of the fused samples' inverse variances, each decayed over τ.
     weight_sum: f64,
     /// Growth of the error variance with time since the last training
-    /// sample, rad²/s, as [`Ageing`] measured it.
-    growth_rad2_s: Option<f64>,
+    /// sample, as [`Ageing`] measured it.
+    ageing: Option<AgeingCurve>,
     last_trained_t_s: Option<f64>,
     extra_variance_rad2: f64,
 }
@@ -76,7 +77,7 @@ impl HeadingFusion {
             sample_ms_rad2: 0.0,
             scored: 0,
             weight_sum: 0.0,
-            growth_rad2_s: None,
+            ageing: None,
             last_trained_t_s: None,
             extra_variance_rad2: 0.0,
         }
@@ -88,10 +89,10 @@ impl HeadingFusion {
         self.tau_s = tau_s;
     }
 
-    /// How fast the error variance grows with time since the last training
-    /// sample, rad²/s, as [`Ageing`] measures it; `None` until it has.
-    pub fn set_growth_rad2_s(&mut self, growth_rad2_s: Option<f64>) {
-        self.growth_rad2_s = growth_rad2_s;
+    /// How the error variance grows with time since the last training
+    /// sample, as [`Ageing`] measures it; `None` until it has.
+    pub fn set_ageing(&mut self, ageing: Option<AgeingCurve>) {
+        self.ageing = ageing;
     }
 
     /// The share of the per-sample variance left after fusion, in (0, 1].
@@ -194,7 +195,7 @@ impl HeadingFusion {
             let a = (t_s - t).max(0.0);
             (STALE_SIGMA_RAD_PER_S * a)
                 .powi(2)
-                .max(self.growth_rad2_s.unwrap_or(0.0) * a)
+                .max(self.ageing.map_or(0.0, |c| c.variance_at(a)))
         });
         Some((
             angle::wrap_pi(attitude_yaw_rad + o + self.rate_rad_s * age),

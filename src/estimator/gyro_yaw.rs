@@ -504,17 +504,34 @@ impl GyroYaw {
         })
     }
 
-    /// The part of the increment's variance from `t0_s` to `t1_s` that a
-    /// constant drift does not explain: the integrated noise, the scale
-    /// error over the turning done, the bias's walk. A filter that follows
-    /// a constant drift on its own (the heading fusion's rate) keeps only this.
-    pub fn wander_variance(&self, t0_s: f64, t1_s: f64) -> Option<f64> {
-        let a = self.cumulative_at(t0_s)?;
-        let b = self.cumulative_at(t1_s)?;
-        let (dg, dv) = (b.0 - a.0, (b.2 - a.2).abs());
-        let span = (t1_s - t0_s).abs();
-        let walk = self.bias_walk().powi(2) * span.powi(3) / 3.0;
-        Some(dv + (self.p[2][2] * dg * dg).max(0.0) + walk)
+    /// What a constant drift does not explain of the gyro's yaw carried to
+    /// `t_s`, as a heading fusion of time constant `tau_s` sees it, rad²:
+    /// the integrated noise, the scale error over the turning done, the
+    /// bias's walk. The fusion's offset is a mean over the samples of the
+    /// last minutes weighted `e^(−lag/τ)`, and a filter that follows a
+    /// constant drift on its own keeps only this. An increment `s` seconds
+    /// before `t_s` is in the carry of every sample older than it, a share
+    /// `e^(−s/τ)` of the weight: its variance counts `e^(−2s/τ)` (a walk's
+    /// `q·τ` over the last τ becomes `q·τ/2`), the turning a scale error
+    /// multiplies `e^(−s/τ)`. `None` where the history does not reach `t_s`.
+    pub fn fused_wander_variance(&self, t_s: f64, tau_s: f64) -> Option<f64> {
+        let (g_now, _, v_now) = self.cumulative_at(t_s)?;
+        if !(tau_s.is_finite() && tau_s > 0.0) {
+            return Some(0.0);
+        }
+        let (mut prev_t, mut prev_g, mut prev_v) = (t_s, g_now, v_now);
+        let (mut noise, mut turning) = (0.0, 0.0);
+        for m in self.marks.iter().rev().skip_while(|m| m.t_s > t_s) {
+            let w = (-(t_s - 0.5 * (prev_t + m.t_s)) / tau_s).exp();
+            noise += (prev_v - m.v).max(0.0) * w * w;
+            turning += (prev_g - m.g) * w;
+            (prev_t, prev_g, prev_v) = (m.t_s, m.g, m.v);
+            if t_s - m.t_s > 5.0 * tau_s {
+                break;
+            }
+        }
+        let walk = self.bias_walk().powi(2) * tau_s.powi(3) / 3.0;
+        Some(noise + (self.p[2][2] * turning * turning).max(0.0) + walk)
     }
 
     /// The increment from `t0_s` to the last gyro sample.
@@ -642,13 +659,26 @@ mod tests {
             turning.propagate(t, [0.0, 0.0, deg(36.0)], 0.0, 0.0);
         }
         let full = still.increment(5.0, 20.0).unwrap().variance_rad2;
-        let wander = still.wander_variance(5.0, 20.0).unwrap();
+        let wander = still.fused_wander_variance(20.0, 15.0).unwrap();
         // The prior bias over 15 s is most of the increment's variance.
         assert!(wander > 0.0 && wander < 0.1 * full, "{wander} vs {full}");
         // Turning, the scale error's share counts.
-        let turned = turning.wander_variance(5.0, 20.0).unwrap();
+        let turned = turning.fused_wander_variance(20.0, 15.0).unwrap();
         assert!(turned > 10.0 * wander, "{turned} vs {wander}");
-        assert!(still.wander_variance(-5.0, 20.0).is_none());
+        assert!(still.fused_wander_variance(-5.0, 15.0).is_none());
+    }
+
+    #[test]
+    fn given_a_long_history_the_fused_noise_is_half_the_walk_over_tau() {
+        let mut g = GyroYaw::default();
+        for k in 0..=10_000 {
+            g.propagate(f64::from(k) * 0.02, [0.0; 3], 0.0, 0.0);
+        }
+        let (tau, arw): (f64, f64) = (15.0, GyroYawConfig::default().arw_rad_sqrt_s);
+        let walk = g.bias_walk().powi(2) * tau.powi(3) / 3.0;
+        let noise = g.fused_wander_variance(200.0, tau).unwrap() - walk;
+        let half = arw * arw * tau / 2.0;
+        assert!((noise / half - 1.0).abs() < 0.01, "{noise} vs {half}");
     }
 
     #[test]

@@ -461,11 +461,11 @@ impl Inertial {
         self.gyro.increment(t0_s, t1_s).map(|i| i.yaw_rad)
     }
 
-    /// What of the gyro's yaw change from `t0_s` to `t1_s` a constant drift
-    /// does not explain, as a variance, rad² (see
-    /// [`GyroYaw::wander_variance`]).
-    pub fn gyro_wander_variance(&self, t0_s: f64, t1_s: f64) -> Option<f64> {
-        self.gyro.wander_variance(t0_s, t1_s)
+    /// What a constant drift does not explain of the gyro's yaw carried to
+    /// `t_s`, as a heading fusion of time constant `tau_s` sees it, rad²
+    /// (see [`GyroYaw::fused_wander_variance`]).
+    pub fn gyro_fused_wander_variance(&self, t_s: f64, tau_s: f64) -> Option<f64> {
+        self.gyro.fused_wander_variance(t_s, tau_s)
     }
 
     /// The compass-free yaws carried to `t_s`.

@@ -4,13 +4,13 @@
 //!
 //! The band aimed at is 60–80 % of sent headings within 1σ and ≥ 93 % within
 //! 2σ. Every scenario is asserted at the 2σ target. At 1σ the copter survey
-//! is asserted in the band; the car loop, the figure-8 and the plane orbit
-//! are more cautious than that (85 %, 80 %, 99 % on these seeds), and their
-//! bounds guard the measured level, not the target. The model's share of σ
-//! is about right on those three; the ageing floor and the gyro carry's
-//! configured noise add what they do not need. The copter needs it: its
-//! reference shares the compass's bias, which no training error shows, and
-//! its model share is low by as much.
+//! and the figure-8 are asserted in the band; the car loop and the plane
+//! orbit are more cautious than that (83 %, 94 % on these seeds), and their
+//! bounds guard the measured level, not the target. On the plane the model's
+//! share, measured against the autopilot's yaw, holds the reference's own
+//! slow error, which the outage's error against the truth does not; on the
+//! car, samples levelled with our own tilt in the outage have their variance
+//! raised by the anomaly check, their errors no larger than the others'.
 //!
 //! Two cases unlike the simulator's defaults are held to the 2σ target too:
 //! an EKF3-like reference with ArduPilot's compass timing, and more iron.
@@ -104,17 +104,17 @@ fn copter_survey_uncertainty_is_in_the_band() {
 
 #[test]
 fn car_loop_uncertainty_meets_the_2_sigma_target() {
-    assert_coverage(Scenario::CarLoop, 0.60..=0.90);
+    assert_coverage(Scenario::CarLoop, 0.60..=0.88);
 }
 
 #[test]
-fn figure8_uncertainty_meets_the_2_sigma_target() {
-    assert_coverage(Scenario::Figure8, 0.60..=0.85);
+fn figure8_uncertainty_is_in_the_band() {
+    assert_coverage(Scenario::Figure8, 0.60..=0.80);
 }
 
 #[test]
 fn plane_orbit_uncertainty_meets_the_2_sigma_target() {
-    assert_coverage(Scenario::PlaneOrbit, 0.60..=1.0);
+    assert_coverage(Scenario::PlaneOrbit, 0.60..=0.97);
 }
 
 /// Every scenario simulated as `base` does and distorted by `iron`: the
@@ -146,7 +146,7 @@ fn assert_2_sigma_everywhere(
 /// error as far as manoeuvring leaves it in the reference, roll and pitch
 /// drifting without GPS) and ArduPilot's compass timing (a fresh field at
 /// 10 Hz, 100 ms older than RAW_IMU's time). The 2σ target holds on every
-/// scenario (95–100 % on these seeds); within 1σ it is cautious (88–96 %).
+/// scenario (94–100 % on these seeds); within 1σ it is cautious (87–96 %).
 #[test]
 fn with_an_ekf3_reference_and_ardupilots_compass_timing_the_2_sigma_target_holds() {
     let base = SimOptions {
@@ -160,9 +160,9 @@ fn with_an_ekf3_reference_and_ardupilots_compass_timing_the_2_sigma_target_holds
 
 /// Unlike the defaults: hard iron of (150, −100, 80) mG and soft iron of
 /// up to 12 % on top of the simulator's own (15–80 mG horizontally, up to
-/// 6 %). The 2σ target holds on every scenario (98–100 % on these seeds);
-/// within 1σ the copter stays in the band (68 %), the others are as
-/// cautious as without it (81–99 %).
+/// 6 %). The 2σ target holds on every scenario (96–100 % on these seeds);
+/// within 1σ the copter stays in the band (67 %), the others are as
+/// cautious as without it (79–94 %).
 #[test]
 fn with_more_iron_the_2_sigma_target_holds() {
     let iron: Iron = (

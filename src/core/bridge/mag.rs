@@ -259,9 +259,13 @@ impl Bridge {
         let mut outcome_accepted = false;
         if let Some(reference) = reference {
             if self.readiness.settled() {
-                self.ageing
-                    .on_trained(p.t_s, &x, reference, self.model.as_ref());
-                self.fusion.set_growth_rad2_s(self.ageing.rate_rad2_s());
+                self.ageing.on_trained(
+                    p.t_s,
+                    &x,
+                    self.model.as_ref(),
+                    self.cfg.output.fusion_tau_s,
+                );
+                self.fusion.set_ageing(self.ageing.curve());
             }
             let outcome = self.model.train(&x, reference);
             outcome_accepted = outcome.accepted;

@@ -483,7 +483,7 @@ impl Bridge {
         self.readiness = Readiness::new(&self.cfg.readiness);
         self.fusion.reset();
         self.ageing = Ageing::default();
-        self.fusion.set_growth_rad2_s(None);
+        self.fusion.set_ageing(None);
         self.reset_counter = self.reset_counter.wrapping_add(1);
     }
 }

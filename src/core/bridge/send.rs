@@ -98,13 +98,13 @@ impl Bridge {
             .base
             .yaw(now, att.yaw_rad + rate * dt, |a, t| inertial.carry(a, t));
         let (yaw, var) = self.fusion.heading(now, yaw_now)?;
-        // The fused offset is a mean over τ of heading minus track, and its
-        // rate follows a constant drift: a gyro carrying the track brings
-        // what else it does over that long into it.
+        // The fused offset is a mean of heading minus track weighted over
+        // τ, and its rate follows a constant drift: a gyro carrying the
+        // track brings what else it does over those lags into it.
         let tau = self.cfg.output.fusion_tau_s;
         let carry = if self.base.on_gyro() && tau > 0.0 {
             inertial
-                .gyro_wander_variance(now - tau, now)
+                .gyro_fused_wander_variance(now, tau)
                 .filter(|v| v.is_finite() && *v >= 0.0)
                 .unwrap_or(0.0)
         } else {
