@@ -21,6 +21,14 @@
 //! reference's slow errors leg by leg differs from its copies soon and then
 //! not much more; one whose hard iron drifts, more and more.
 //!
+//! The live model smooths over its memory, so a slow drift moves it little
+//! in the first minute or two while it moves the truth as much as ever: the
+//! difference undercounts a walk at ages short against that memory. So the
+//! two oldest copies (one to three periods old, past the reference's slow
+//! error) are also scored against the reference on the same samples, and
+//! the growth of `e_older² − e_younger²` per second of age, a walk's rate,
+//! is the least the curve adds at any age.
+//!
 //! A model still converging makes its copies differ from the live model
 //! without anything having drifted. Training starts where readiness has
 //! settled, when the model is still learning fast; so the first copy is
@@ -49,23 +57,30 @@ pub struct AgeingCurve {
     /// `len` of them measured.
     points: [(f64, f64); COPIES],
     len: usize,
+    /// The growth between the two oldest copies against the reference,
+    /// rad²/s: a walk's, at least, at every age.
+    walk_rad2_s: f64,
 }
 
 impl AgeingCurve {
     /// The variance added by `age_s` seconds without training, rad².
     pub fn variance_at(&self, age_s: f64) -> f64 {
-        if age_s.is_nan() || age_s <= 0.0 || self.len == 0 {
+        if age_s.is_nan() || age_s <= 0.0 {
             return 0.0;
+        }
+        let walk = self.walk_rad2_s.max(0.0) * age_s;
+        if self.len == 0 {
+            return walk;
         }
         let (mut a0, mut v0) = (0.0, 0.0);
         for &(a1, v) in &self.points[..self.len] {
             let v1 = v.max(v0);
             if age_s <= a1 {
-                return v0 + (v1 - v0) * (age_s - a0) / (a1 - a0);
+                return walk.max(v0 + (v1 - v0) * (age_s - a0) / (a1 - a0));
             }
             (a0, v0) = (a1, v1);
         }
-        v0 * age_s / a0
+        walk.max(v0 * age_s / a0)
     }
 }
 
@@ -94,6 +109,8 @@ pub struct Ageing {
     copies: VecDeque<Copy>,
     last_t_s: Option<f64>,
     bins: [AgeBin; COPIES],
+    walk_samples: u32,
+    walk_rad2_s: f64,
 }
 
 impl std::fmt::Debug for Ageing {
@@ -111,7 +128,14 @@ impl std::fmt::Debug for Ageing {
 impl Ageing {
     /// A training sample `x` at `t_s`, the live `model` before this
     /// sample's update; `average_s`: the heading fusion's time constant.
-    pub fn on_trained(&mut self, t_s: f64, x: &CompInput, model: &dyn Compensator, average_s: f64) {
+    pub fn on_trained(
+        &mut self,
+        t_s: f64,
+        x: &CompInput,
+        reference_rad: f64,
+        model: &dyn Compensator,
+        average_s: f64,
+    ) {
         if !t_s.is_finite() {
             return;
         }
@@ -170,6 +194,27 @@ impl Ageing {
             bin.age_s += w * (age - bin.age_s);
             bin.square_rad2 += w * (c.mean_diff_rad * c.mean_diff_rad - bin.square_rad2);
         }
+        self.score_the_oldest(dt, x, reference_rad);
+    }
+
+    /// The two oldest copies against the reference on the same sample: what
+    /// one more period without training costs once the reference's slow
+    /// error no longer follows either (the sample's noise and the
+    /// reference's error cancel in the difference of squares).
+    fn score_the_oldest(&mut self, dt: f64, x: &CompInput, reference_rad: f64) {
+        if self.copies.len() < COPIES {
+            return;
+        }
+        let (older, younger) = (&self.copies[COPIES - 1], &self.copies[COPIES - 2]);
+        let error = |m: &dyn Compensator| angle::diff(m.predict(x).heading_rad, reference_rad);
+        let (e_o, e_y) = (error(older.model.as_ref()), error(younger.model.as_ref()));
+        let g = (e_o * e_o - e_y * e_y) / (younger.frozen_s - older.frozen_s);
+        if !g.is_finite() {
+            return;
+        }
+        self.walk_samples = self.walk_samples.saturating_add(1);
+        let w = (1.0 / f64::from(self.walk_samples)).max(1.0 - (-dt / WINDOW_S).exp());
+        self.walk_rad2_s += w * (g - self.walk_rad2_s);
     }
 
     /// What the measurement says so far; `None` before anything was measured.
@@ -183,7 +228,8 @@ impl Ageing {
             curve.points[curve.len] = (bin.age_s, bin.square_rad2.max(0.0));
             curve.len += 1;
         }
-        (curve.len > 0).then_some(curve)
+        curve.walk_rad2_s = self.walk_rad2_s.max(0.0);
+        (curve.len > 0 || self.walk_samples > 0).then_some(curve)
     }
 }
 
@@ -250,7 +296,7 @@ mod tests {
             let x = input(t, angle::wrap_pi(k as f64 * 0.01));
             let reference =
                 angle::wrap_pi(x.raw_heading_rad + offset + 0.5f64.to_radians() * rng.normal());
-            a.on_trained(t, &x, &model, 15.0);
+            a.on_trained(t, &x, reference, &model, 15.0);
             model.train(&x, reference);
         }
         a.curve().unwrap().variance_at(120.0) / 120.0
@@ -268,7 +314,7 @@ mod tests {
             let t = k as f64 * 0.1;
             let x = input(t, angle::wrap_pi(k as f64 * 0.01));
             let reference = angle::wrap_pi(x.raw_heading_rad + truth);
-            a.on_trained(t, &x, &model, 15.0);
+            a.on_trained(t, &x, reference, &model, 15.0);
             model.train(&x, reference);
         }
         a.curve().unwrap().variance_at(120.0).sqrt().to_degrees()
@@ -296,7 +342,7 @@ mod tests {
             r = phi * r + sigma * (1.0 - phi * phi).sqrt() * rng.normal();
             let x = input(t, angle::wrap_pi(k as f64 * 0.01));
             let reference = angle::wrap_pi(x.raw_heading_rad + r);
-            a.on_trained(t, &x, &model, 15.0);
+            a.on_trained(t, &x, reference, &model, 15.0);
             model.train(&x, reference);
         }
         let c = a.curve().unwrap();
@@ -317,10 +363,11 @@ mod tests {
     }
 
     #[test]
-    fn the_curve_runs_from_none_through_the_points_and_on_at_the_oldest_slope() {
+    fn the_curve_runs_from_none_through_the_points_on_at_the_oldest_slope_and_at_least_the_walk() {
         let c = AgeingCurve {
             points: [(30.0, 3.0), (90.0, 2.0), (150.0, 6.0)],
             len: 3,
+            walk_rad2_s: 0.0,
         };
         assert_eq!(c.variance_at(0.0), 0.0);
         assert!((c.variance_at(15.0) - 1.5).abs() < 1e-12);
@@ -329,6 +376,13 @@ mod tests {
         assert!((c.variance_at(120.0) - 4.5).abs() < 1e-12);
         assert!((c.variance_at(300.0) - 12.0).abs() < 1e-12);
         assert_eq!(AgeingCurve::default().variance_at(100.0), 0.0);
+        // A walk measured against the reference is the least at every age.
+        let walked = AgeingCurve {
+            walk_rad2_s: 0.1,
+            ..c
+        };
+        assert!((walked.variance_at(15.0) - 1.5).abs() < 1e-12);
+        assert!((walked.variance_at(300.0) - 30.0).abs() < 1e-12);
     }
 
     #[test]

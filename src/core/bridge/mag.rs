@@ -262,6 +262,7 @@ impl Bridge {
                 self.ageing.on_trained(
                     p.t_s,
                     &x,
+                    reference,
                     self.model.as_ref(),
                     self.cfg.output.fusion_tau_s,
                 );
