@@ -84,11 +84,13 @@ impl AgeingCurve {
     }
 }
 
-/// A frozen copy, when it was frozen, and its difference from the live
-/// model averaged over the fusion's time constant, rad.
+/// A frozen copy, when it was frozen, its heading on the newest sample and
+/// its difference from the live model averaged over the fusion's time
+/// constant, rad.
 struct Copy {
     model: Box<dyn Compensator>,
     frozen_s: f64,
+    heading_rad: f64,
     mean_diff_rad: f64,
 }
 
@@ -160,6 +162,7 @@ impl Ageing {
                 self.copies.push_front(Copy {
                     model: model.frozen(),
                     frozen_s: t_s,
+                    heading_rad: f64::NAN,
                     mean_diff_rad: 0.0,
                 });
                 self.copies.truncate(COPIES);
@@ -174,7 +177,8 @@ impl Ageing {
             1.0
         };
         for c in &mut self.copies {
-            let d = angle::diff(c.model.predict(x).heading_rad, live);
+            c.heading_rad = c.model.predict(x).heading_rad;
+            let d = angle::diff(c.heading_rad, live);
             if !d.is_finite() {
                 continue;
             }
@@ -194,20 +198,22 @@ impl Ageing {
             bin.age_s += w * (age - bin.age_s);
             bin.square_rad2 += w * (c.mean_diff_rad * c.mean_diff_rad - bin.square_rad2);
         }
-        self.score_the_oldest(dt, x, reference_rad);
+        self.score_the_oldest(dt, reference_rad);
     }
 
     /// The two oldest copies against the reference on the same sample: what
     /// one more period without training costs once the reference's slow
     /// error no longer follows either (the sample's noise and the
     /// reference's error cancel in the difference of squares).
-    fn score_the_oldest(&mut self, dt: f64, x: &CompInput, reference_rad: f64) {
+    fn score_the_oldest(&mut self, dt: f64, reference_rad: f64) {
         if self.copies.len() < COPIES {
             return;
         }
         let (older, younger) = (&self.copies[COPIES - 1], &self.copies[COPIES - 2]);
-        let error = |m: &dyn Compensator| angle::diff(m.predict(x).heading_rad, reference_rad);
-        let (e_o, e_y) = (error(older.model.as_ref()), error(younger.model.as_ref()));
+        let (e_o, e_y) = (
+            angle::diff(older.heading_rad, reference_rad),
+            angle::diff(younger.heading_rad, reference_rad),
+        );
         let g = (e_o * e_o - e_y * e_y) / (younger.frozen_s - older.frozen_s);
         if !g.is_finite() {
             return;
