@@ -315,14 +315,31 @@ impl AnomalyDetector {
         verdict
     }
 
+    /// How far `d`'s inclination is from what was learned normal at its
+    /// heading, rad; `None` before the detector is armed.
+    pub fn inclination_offset_rad(&self, d: &Departure) -> Option<f64> {
+        if !(self.cfg.enabled && self.armed()) {
+            return None;
+        }
+        let band = self.band_for(d);
+        Some(d.inclination_rad - band.inclination.mean)
+    }
+
+    /// The learned band at `d`'s heading sector, or all headings' where the
+    /// sector has too few samples.
+    fn band_for(&self, d: &Departure) -> Band {
+        let sector = crate::estimator::angle::sector(d.heading_rad, SECTORS);
+        let per_sector = u64::from(self.cfg.min_samples).div_ceil(SECTORS as u64);
+        match self.sectors.get(sector) {
+            Some(b) if b.magnitude.n >= per_sector => *b,
+            _ => self.all,
+        }
+    }
+
     fn judge(&mut self, t_s: f64, d: &Departure, learn: bool) {
         let armed = self.armed();
         let sector = crate::estimator::angle::sector(d.heading_rad, SECTORS);
-        let per_sector = u64::from(self.cfg.min_samples).div_ceil(SECTORS as u64);
-        let band = match self.sectors.get(sector) {
-            Some(b) if b.magnitude.n >= per_sector => *b,
-            _ => self.all,
-        };
+        let band = self.band_for(d);
         let dm = (d.magnitude_rel - band.magnitude.mean).abs();
         let di = (d.inclination_rad - band.inclination.mean).abs();
         let excess_pct = 100.0 * (dm - BAND_SIGMA * band.magnitude.sigma());

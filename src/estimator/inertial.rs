@@ -59,6 +59,11 @@ const MIN_SHOWN_DRIFT_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
 const UNAIDED_SPEED_M_S: f64 = 5.0;
 /// Memory of how far our tilt was from the autopilot's GPS-aided one, s.
 const OWN_TILT_CHECK_S: f64 = 120.0;
+/// Memory of how far the field levelled with each tilt is from its
+/// inclination with GPS, s: long enough for a turning vehicle to show both
+/// axes of a tilt error (the inclination sees only the one about magnetic
+/// east), short enough to follow a braking or a turn.
+const FIELD_TILT_MEMORY_S: f64 = 5.0;
 
 /// The compass-free yaws at one time, each with its variance.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -92,6 +97,10 @@ pub struct Inertial {
     own_tilt_ms_rad2: Option<f64>,
     /// The same without GPS: what it grew to says how far the autopilot's drifted.
     outage_gap_ms_rad2: Option<f64>,
+    /// Without GPS, the mean squares of the field's inclination offset from
+    /// what was normal with GPS, levelled with our tilt and with the
+    /// autopilot's, rad², and the time of the last.
+    field_tilt_ms: Option<(f64, f64, f64)>,
     /// GPS is lost to us but not to the autopilot.
     autopilot_aided: bool,
 }
@@ -134,6 +143,7 @@ impl Inertial {
             lost_since_s: None,
             own_tilt_ms_rad2: None,
             outage_gap_ms_rad2: None,
+            field_tilt_ms: None,
             autopilot_aided: false,
         }
     }
@@ -160,6 +170,7 @@ impl Inertial {
             (true, _) => {
                 self.lost_since_s = None;
                 self.outage_gap_ms_rad2 = None;
+                self.field_tilt_ms = None;
             }
             (false, None) => self.lost_since_s = Some(t_s),
             (false, Some(_)) => {}
@@ -316,18 +327,30 @@ impl Inertial {
         let degraded = ((t_s - t0) / AUTOPILOT_TILT_DEGRADE_S).clamp(0.0, 1.0);
         let most = AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD
             .hypot(AUTOPILOT_TILT_SIGMA_WITHOUT_GPS_RAD * degraded);
-        let excess = self.outage_gap_ms_rad2.unwrap_or(0.0) - self.own_tilt_ms_rad2.unwrap_or(0.0);
+        // The gap the field puts on our tilt is not the autopilot's drift;
+        // what it puts on the autopilot's is.
+        let field = self.field_tilt_evidence_rad2();
+        let excess = self.outage_gap_ms_rad2.unwrap_or(0.0)
+            - self.own_tilt_ms_rad2.unwrap_or(0.0)
+            - field.max(0.0);
         let drift = if excess > MIN_SHOWN_DRIFT_RAD.powi(2) {
             excess.sqrt()
         } else {
             0.0
         };
-        let shown = AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD.hypot(drift);
+        let shown = AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD
+            .hypot(drift)
+            .max((-field).max(0.0).sqrt());
         if shown.is_finite() {
             shown.min(most)
         } else {
             most
         }
+    }
+
+    /// Our roll and pitch nearest `t_s` in the recent history, rad.
+    pub fn own_roll_pitch(&self, t_s: f64) -> Option<(f64, f64)> {
+        self.own_tilt_at(t_s).map(|t| (t.roll_rad, t.pitch_rad))
     }
 
     /// Our tilt nearest `t_s` in the recent history, its variance at least
@@ -343,14 +366,52 @@ impl Inertial {
             })
     }
 
+    /// The field at `t_s` levelled with our tilt and with the autopilot's:
+    /// how far each one's inclination is from what was normal with GPS
+    /// (`None` where not known), rad. Only without GPS: a tilt error about
+    /// magnetic east turns the levelled field's inclination by as much, so
+    /// the magnetometer tells which of two disagreeing tilts is off.
+    pub fn observe_field_inclination(
+        &mut self,
+        t_s: f64,
+        own_rad: Option<f64>,
+        autopilot_rad: Option<f64>,
+    ) {
+        if self.gps_healthy() || !t_s.is_finite() {
+            return;
+        }
+        let (Some(own), Some(ap)) = (own_rad, autopilot_rad) else {
+            return;
+        };
+        if !(own.is_finite() && ap.is_finite()) {
+            return;
+        }
+        let (o2, a2) = (own * own, ap * ap);
+        let (mo, ma, t0) = self.field_tilt_ms.unwrap_or((o2, a2, t_s));
+        let w = ((t_s - t0).max(0.0) / FIELD_TILT_MEMORY_S).min(1.0);
+        self.field_tilt_ms = Some((mo + w * (o2 - mo), ma + w * (a2 - ma), t_s));
+    }
+
+    /// How much more the field disagrees with our tilt than with the
+    /// autopilot's (positive) or the other way (negative), as a tilt
+    /// variance per axis, rad²: what the two share (the field's own
+    /// scatter, a calibration's residual) cancels.
+    fn field_tilt_evidence_rad2(&self) -> f64 {
+        self.field_tilt_ms.map_or(0.0, |(o, a, _)| o - a)
+    }
+
     /// Whose roll and pitch to level the field with at `t_s`: the
     /// autopilot's (`autopilot`) while GPS is healthy; without it ours or the
     /// autopilot's, whichever is more certain then. Ours is taken to be no
     /// better than it was against the autopilot's GPS-aided tilt.
     pub fn tilt_choice(&self, t_s: f64, autopilot: (f64, f64)) -> Option<TiltChoice> {
         let sigma_ap = self.autopilot_tilt_sigma_rad(t_s);
+        let field = self.field_tilt_evidence_rad2().max(0.0);
         let own = self.own_tilt_at(t_s).map(|t| Tilt {
-            variance_rad2: t.variance_rad2.max(self.own_tilt_ms_rad2.unwrap_or(0.0)),
+            variance_rad2: t
+                .variance_rad2
+                .max(self.own_tilt_ms_rad2.unwrap_or(0.0))
+                .max(field),
             ..t
         });
         let ap_ok = autopilot.0.is_finite() && autopilot.1.is_finite();
@@ -552,6 +613,46 @@ mod tests {
         let later = i.tilt_choice(80.0, (drift(80.0), 0.0)).unwrap();
         assert_eq!(later.source, tilt::TiltSource::Own, "{later:?}");
         assert!(i.autopilot_tilt_sigma_rad(80.0) > 1.5_f64.to_radians());
+    }
+
+    #[test]
+    fn given_gps_lost_when_ours_drifts_and_the_field_agrees_with_the_autopilot_then_the_autopilots_is_kept(
+    ) {
+        let mut i = Inertial::new(None, 0.0);
+        for k in 0..300 {
+            i.on_imu(f64::from(k) * 0.04, &imu_at_rest(), Some((0.0, 0.0)));
+        }
+        i.set_gps_healthy(12.0, false, false);
+        // The same 4° gap as above, but the field levelled with our tilt is
+        // off by it and levelled with the autopilot's is not: ours is off.
+        let gap = |t: f64| (4.0 * ((t - 12.0) / 60.0).min(1.0)).to_radians();
+        for k in 300..2000 {
+            let t = f64::from(k) * 0.04;
+            i.on_imu(t, &imu_at_rest(), Some((gap(t), 0.0)));
+            if k % 2 == 0 {
+                i.observe_field_inclination(t, Some(gap(t)), Some(0.0));
+            }
+        }
+        let c = i.tilt_choice(80.0, (gap(80.0), 0.0)).unwrap();
+        assert_eq!(c.source, tilt::TiltSource::Autopilot, "{c:?}");
+        assert!(i.autopilot_tilt_sigma_rad(80.0) < 0.5_f64.to_radians());
+        // And the other way: the field sides with ours, the autopilot's is
+        // taken to be at least as far off as the field shows.
+        let mut j = Inertial::new(None, 0.0);
+        for k in 0..300 {
+            j.on_imu(f64::from(k) * 0.04, &imu_at_rest(), Some((0.0, 0.0)));
+        }
+        j.set_gps_healthy(12.0, false, false);
+        for k in 300..2000 {
+            let t = f64::from(k) * 0.04;
+            j.on_imu(t, &imu_at_rest(), Some((gap(t), 0.0)));
+            if k % 2 == 0 {
+                j.observe_field_inclination(t, Some(0.0), Some(gap(t)));
+            }
+        }
+        let c = j.tilt_choice(80.0, (gap(80.0), 0.0)).unwrap();
+        assert_eq!(c.source, tilt::TiltSource::Own, "{c:?}");
+        assert!(j.autopilot_tilt_sigma_rad(80.0) > 3.5_f64.to_radians());
     }
 
     #[test]

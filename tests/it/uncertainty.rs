@@ -3,14 +3,12 @@
 //! returns), three seeds per scenario, the default model.
 //!
 //! The band aimed at is 60–80 % of sent headings within 1σ and ≥ 93 % within
-//! 2σ. Every scenario is asserted at the 2σ target. At 1σ the copter survey
-//! and the figure-8 are asserted in the band; the car loop and the plane
-//! orbit are more cautious than that (84 %, 98 % on these seeds), and their
-//! bounds guard the measured level, not the target. On the plane the model's
-//! share, measured against the autopilot's yaw, holds the reference's own
-//! slow error, which the outage's error against the truth does not; on the
-//! car, samples levelled with our own tilt in the outage have their variance
-//! raised by the anomaly check, their errors no larger than the others'.
+//! 2σ. Every scenario is asserted at the 2σ target. At 1σ the copter survey,
+//! the car loop and the figure-8 are asserted in the band; the plane orbit is
+//! more cautious than that (98 % on these seeds), and its bound guards the
+//! measured level, not the target. On the plane the model's share, measured
+//! against the autopilot's yaw, holds the reference's own slow error, which
+//! the outage's error against the truth does not.
 //!
 //! Two cases unlike the simulator's defaults are held to the 2σ target too:
 //! an EKF3-like reference with ArduPilot's compass timing, and more iron.
@@ -103,8 +101,8 @@ fn copter_survey_uncertainty_is_in_the_band() {
 }
 
 #[test]
-fn car_loop_uncertainty_meets_the_2_sigma_target() {
-    assert_coverage(Scenario::CarLoop, 0.60..=0.88);
+fn car_loop_uncertainty_is_in_the_band() {
+    assert_coverage(Scenario::CarLoop, 0.60..=0.80);
 }
 
 #[test]
@@ -146,7 +144,7 @@ fn assert_2_sigma_everywhere(
 /// error as far as manoeuvring leaves it in the reference, roll and pitch
 /// drifting without GPS) and ArduPilot's compass timing (a fresh field at
 /// 10 Hz, 100 ms older than RAW_IMU's time). The 2σ target holds on every
-/// scenario (94–100 % on these seeds); within 1σ it is cautious (87–96 %).
+/// scenario (95–100 % on these seeds); within 1σ it is cautious (88–97 %).
 #[test]
 fn with_an_ekf3_reference_and_ardupilots_compass_timing_the_2_sigma_target_holds() {
     let base = SimOptions {
@@ -160,9 +158,9 @@ fn with_an_ekf3_reference_and_ardupilots_compass_timing_the_2_sigma_target_holds
 
 /// Unlike the defaults: hard iron of (150, −100, 80) mG and soft iron of
 /// up to 12 % on top of the simulator's own (15–80 mG horizontally, up to
-/// 6 %). The 2σ target holds on every scenario (97–100 % on these seeds);
-/// within 1σ the copter stays in the band (67 %), the others are as
-/// cautious as without it (80–99 %).
+/// 6 %). The 2σ target holds on every scenario (95–100 % on these seeds);
+/// within 1σ the copter and the car stay in the band (67 %, 64 %), the
+/// figure-8 and the plane are as cautious as without it (80 %, 99 %).
 #[test]
 fn with_more_iron_the_2_sigma_target_holds() {
     let iron: Iron = (

@@ -232,6 +232,10 @@ impl Bridge {
         let verdict = self
             .anomaly
             .assess(p.t_s, departure, gps == GpsState::Healthy);
+        // A disturbed field says nothing about whose tilt is off.
+        if gps != GpsState::Healthy && verdict == Verdict::Normal {
+            self.weigh_tilts_by_the_field(&p, att, earth_ned);
+        }
         // The heading error an anomalous field can cause is not noise: it
         // is added after the fusion, not averaged by it.
         let mut anomaly_variance_rad2 = 0.0;
@@ -318,6 +322,29 @@ impl Bridge {
             trained,
             anomaly: verdict,
         }));
+    }
+
+    /// Without GPS: how far the field levelled with our tilt, and with the
+    /// autopilot's, is from its normal inclination, for the next tilt choice.
+    fn weigh_tilts_by_the_field(
+        &mut self,
+        p: &PendingMag,
+        att: Attitude,
+        earth_ned: Option<[f64; 3]>,
+    ) {
+        // An uncalibrated field's inclination turns with the iron as the
+        // vehicle turns: it tells too little of the tilt.
+        let (Some(ned), Some(cal)) = (earth_ned, self.model.calibration()) else {
+            return;
+        };
+        let offset = |(roll, pitch): (f64, f64)| {
+            anomaly::departure(p.field, roll, pitch, self.current_a, ned, Some(&cal))
+                .and_then(|d| self.anomaly.inclination_offset_rad(&d))
+        };
+        let own = self.inertial.own_roll_pitch(p.t_s).and_then(offset);
+        let autopilot = offset((att.roll_rad, att.pitch_rad));
+        self.inertial
+            .observe_field_inclination(p.t_s, own, autopilot);
     }
 
     /// The training gate: the reference to train a sample at `t_s` on, or
