@@ -94,13 +94,29 @@ struct Copy {
     mean_diff_rad: f64,
 }
 
-/// Running means, over `WINDOW_S`, of a period's age and squared difference.
+/// The weight of a new sample in a running mean: the plain mean over the
+/// first samples, then one over the last `WINDOW_S` of training.
+#[derive(Debug, Clone, Copy, Default)]
+struct WindowWeight {
+    samples: u32,
+    last_t_s: Option<f64>,
+}
+
+impl WindowWeight {
+    fn next(&mut self, t_s: f64) -> f64 {
+        let dt = self.last_t_s.map_or(0.0, |p| (t_s - p).max(0.0));
+        self.last_t_s = Some(t_s);
+        self.samples = self.samples.saturating_add(1);
+        (1.0 / f64::from(self.samples)).max(1.0 - (-dt / WINDOW_S).exp())
+    }
+}
+
+/// Running means of a period's age and squared difference.
 #[derive(Debug, Clone, Copy, Default)]
 struct AgeBin {
-    samples: u32,
+    weight: WindowWeight,
     age_s: f64,
     square_rad2: f64,
-    last_t_s: f64,
 }
 
 #[derive(Default)]
@@ -111,7 +127,7 @@ pub struct Ageing {
     copies: VecDeque<Copy>,
     last_t_s: Option<f64>,
     bins: [AgeBin; COPIES],
-    walk_samples: u32,
+    walk_weight: WindowWeight,
     walk_rad2_s: f64,
 }
 
@@ -187,25 +203,18 @@ impl Ageing {
             let Some(bin) = self.bins.get_mut((age / PERIOD_S) as usize) else {
                 continue;
             };
-            let dt_bin = if bin.samples == 0 {
-                0.0
-            } else {
-                (t_s - bin.last_t_s).max(0.0)
-            };
-            bin.samples = bin.samples.saturating_add(1);
-            bin.last_t_s = t_s;
-            let w = (1.0 / f64::from(bin.samples)).max(1.0 - (-dt_bin / WINDOW_S).exp());
+            let w = bin.weight.next(t_s);
             bin.age_s += w * (age - bin.age_s);
             bin.square_rad2 += w * (c.mean_diff_rad * c.mean_diff_rad - bin.square_rad2);
         }
-        self.score_the_oldest(dt, reference_rad);
+        self.score_the_oldest(t_s, reference_rad);
     }
 
     /// The two oldest copies against the reference on the same sample: what
     /// one more period without training costs once the reference's slow
     /// error no longer follows either (the sample's noise and the
     /// reference's error cancel in the difference of squares).
-    fn score_the_oldest(&mut self, dt: f64, reference_rad: f64) {
+    fn score_the_oldest(&mut self, t_s: f64, reference_rad: f64) {
         if self.copies.len() < COPIES {
             return;
         }
@@ -218,8 +227,7 @@ impl Ageing {
         if !g.is_finite() {
             return;
         }
-        self.walk_samples = self.walk_samples.saturating_add(1);
-        let w = (1.0 / f64::from(self.walk_samples)).max(1.0 - (-dt / WINDOW_S).exp());
+        let w = self.walk_weight.next(t_s);
         self.walk_rad2_s += w * (g - self.walk_rad2_s);
     }
 
@@ -229,13 +237,13 @@ impl Ageing {
         for bin in self
             .bins
             .iter()
-            .take_while(|b| b.samples > 0 && b.age_s > 0.0)
+            .take_while(|b| b.weight.samples > 0 && b.age_s > 0.0)
         {
             curve.points[curve.len] = (bin.age_s, bin.square_rad2.max(0.0));
             curve.len += 1;
         }
         curve.walk_rad2_s = self.walk_rad2_s.max(0.0);
-        (curve.len > 0 || self.walk_samples > 0).then_some(curve)
+        (curve.len > 0 || self.walk_weight.samples > 0).then_some(curve)
     }
 }
 

@@ -5,6 +5,7 @@ use crate::core::telemetry::{self, MagSample};
 use crate::estimator::align::{Attitude, Lookup};
 use crate::estimator::angle;
 use crate::estimator::anomaly::{self, Verdict};
+use crate::estimator::compensator::field::Calibration;
 use crate::estimator::compensator::{CompInput, Estimate};
 use crate::estimator::gps::GpsState;
 use crate::estimator::heading::{self, field_is_plausible, EarthField};
@@ -225,8 +226,8 @@ impl Bridge {
             None => {}
         }
         let gps = self.gps.state();
+        let cal = earth_ned.and_then(|_| self.model.calibration());
         let departure = earth_ned.and_then(|ned| {
-            let cal = self.model.calibration();
             anomaly::departure(p.field, roll, pitch, self.current_a, ned, cal.as_ref())
         });
         let verdict = self
@@ -234,7 +235,7 @@ impl Bridge {
             .assess(p.t_s, departure, gps == GpsState::Healthy);
         // A disturbed field says nothing about whose tilt is off.
         if gps != GpsState::Healthy && verdict == Verdict::Normal {
-            self.weigh_tilts_by_the_field(&p, att, earth_ned);
+            self.weigh_tilts_by_the_field(&p, att, earth_ned, cal.as_ref());
         }
         // The heading error an anomalous field can cause is not noise: it
         // is added after the fusion, not averaged by it.
@@ -331,14 +332,15 @@ impl Bridge {
         p: &PendingMag,
         att: Attitude,
         earth_ned: Option<[f64; 3]>,
+        cal: Option<&Calibration>,
     ) {
         // An uncalibrated field's inclination turns with the iron as the
         // vehicle turns: it tells too little of the tilt.
-        let (Some(ned), Some(cal)) = (earth_ned, self.model.calibration()) else {
+        let (Some(ned), Some(cal)) = (earth_ned, cal) else {
             return;
         };
         let offset = |(roll, pitch): (f64, f64)| {
-            anomaly::departure(p.field, roll, pitch, self.current_a, ned, Some(&cal))
+            anomaly::departure(p.field, roll, pitch, self.current_a, ned, Some(cal))
                 .and_then(|d| self.anomaly.inclination_offset_rad(&d))
         };
         let own = self.inertial.own_roll_pitch(p.t_s).and_then(offset);
