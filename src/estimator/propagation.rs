@@ -21,6 +21,15 @@
 //! a reset, which is checked too), so the fusion's offset to it is learned
 //! as before.
 //!
+//! What was not followed may have been motion: a turn that stops between
+//! two ATTITUDEs leaves the trapezoid off by more than its bound (a copter's
+//! snap turn, ATTITUDE at 5 Hz). Until the fusion's offset has taken the
+//! magnetometer's word for it, that is an error of the track. The fusion's
+//! offset takes in a step of the track over its τ, so what is left of the
+//! parts not followed is their sum, each decayed `e^(−Δt/τ)`; its square is
+//! the track's variance. Summed with their signs: an ATTITUDE's own noise,
+//! not followed, telescopes to the last message's, not a walk.
+//!
 //! Without GPS, though, the autopilot may be fusing our heading: then its
 //! yaw follows what we sent, and any part of its increments we follow feeds
 //! our own corrections back into the track we correct (a loop whose gain the
@@ -55,9 +64,35 @@ pub struct YawPropagation {
     last: Option<(f64, f64, f64)>,
     /// Propagated yaw minus ATTITUDE.yaw, rad.
     d_rad: f64,
+    /// The fusion's time constant, s: how long an error of the track lasts.
+    tau_s: f64,
+    /// Σ of what was not followed, each decayed over τ to `unfollowed_t_s`, rad.
+    unfollowed_rad: f64,
+    unfollowed_t_s: f64,
 }
 
 impl YawPropagation {
+    /// The time constant of the fusion the track carries, s.
+    pub fn set_tau_s(&mut self, tau_s: f64) {
+        self.tau_s = tau_s;
+    }
+
+    /// The variance at `t_s` of what the track did not follow of ATTITUDE's
+    /// increments, as far as the fusion still holds it, rad².
+    pub fn unfollowed_variance_rad2(&self, t_s: f64) -> f64 {
+        self.unfollowed_at(t_s).powi(2)
+    }
+
+    /// What the fusion still holds at `t_s` of the parts not followed, rad.
+    fn unfollowed_at(&self, t_s: f64) -> f64 {
+        let dt = (t_s - self.unfollowed_t_s).max(0.0);
+        if self.tau_s > 0.0 {
+            self.unfollowed_rad * (-dt / self.tau_s).exp()
+        } else {
+            0.0
+        }
+    }
+
     /// An ATTITUDE at `t_s` with `yaw` and the yaw angle's rate `rate`,
     /// its increment followed as `check` says.
     pub fn on_attitude(&mut self, t_s: f64, yaw: f64, rate: f64, check: Check) {
@@ -83,6 +118,8 @@ impl YawPropagation {
         let followed = unexplained.clamp(-bound, bound);
         if followed.is_finite() {
             self.d_rad = angle::wrap_pi(self.d_rad + followed - unexplained);
+            self.unfollowed_rad = self.unfollowed_at(t_s) + unexplained - followed;
+            self.unfollowed_t_s = self.unfollowed_t_s.max(t_s);
         }
     }
 
@@ -91,11 +128,13 @@ impl YawPropagation {
         angle::wrap_pi(attitude_yaw_rad + self.d_rad)
     }
 
-    /// Makes the propagated yaw `yaw_rad` where ATTITUDE's is `attitude_yaw_rad`.
+    /// Makes the propagated yaw `yaw_rad` where ATTITUDE's is `attitude_yaw_rad`:
+    /// what was not followed before is not in it.
     pub fn rebase(&mut self, attitude_yaw_rad: f64, yaw_rad: f64) {
         let d = angle::diff(yaw_rad, attitude_yaw_rad);
         if d.is_finite() {
             self.d_rad = d;
+            self.unfollowed_rad = 0.0;
         }
     }
 }
@@ -115,9 +154,25 @@ pub struct BaseTrack {
 }
 
 impl BaseTrack {
+    /// A track carried for a fusion of time constant `tau_s`.
+    pub fn new(tau_s: f64) -> Self {
+        let mut b = Self::default();
+        b.set_tau_s(tau_s);
+        b
+    }
+
+    pub fn set_tau_s(&mut self, tau_s: f64) {
+        self.propagation.set_tau_s(tau_s);
+    }
+
     /// Whether the gyro carries the track.
     pub fn on_gyro(&self) -> bool {
         self.anchor.is_some()
+    }
+
+    /// Whether the gyro carries the track to `t_s` (it may not reach it).
+    pub fn gyro_reaches(&self, t_s: f64, carry: impl Fn(YawAt, f64) -> Option<YawAt>) -> bool {
+        self.anchor.and_then(|a| carry(a, t_s)).is_some()
     }
 
     /// The track at `t_s` when ATTITUDE's yaw there is `attitude_yaw_rad`;
@@ -153,9 +208,11 @@ impl BaseTrack {
         attitude_yaw_rad: f64,
         carry: impl Fn(YawAt, f64) -> Option<YawAt>,
     ) {
-        let yaw = self.yaw(t_s, attitude_yaw_rad, carry);
-        self.anchor = None;
-        self.propagation.rebase(attitude_yaw_rad, yaw);
+        // Where the gyro did not reach, the propagated yaw carried the track
+        // and stays as it is.
+        if let Some(y) = self.anchor.take().and_then(|a| carry(a, t_s)) {
+            self.propagation.rebase(attitude_yaw_rad, y.yaw_rad);
+        }
     }
 
     /// Keeps the anchor within the gyro's history through a long outage.
@@ -221,6 +278,47 @@ mod tests {
         assert!(gyro_err.abs() > deg(0.1), "{}", gyro_err.to_degrees());
         let e = run(Check::Bounded, truth, rate, |_| 0.0);
         assert!(e.abs() < deg(0.01), "{}", e.to_degrees());
+    }
+
+    #[test]
+    fn given_a_turn_that_stops_between_two_attitudes_when_not_followed_then_the_track_says_how_unsure_it_is(
+    ) {
+        let mut p = YawPropagation::default();
+        p.set_tau_s(10.0);
+        // At rest, then 20° further 0.2 s later and at rest again: the rates
+        // at both ends explain nothing, the turn is not followed.
+        p.on_attitude(0.0, 0.0, 0.0, Check::Bounded);
+        p.on_attitude(0.2, deg(20.0), 0.0, Check::Bounded);
+        assert!((p.yaw(deg(20.0)) - 0.0).abs() < 1e-12);
+        let v = p.unfollowed_variance_rad2(0.2);
+        assert!((v - deg(20.0).powi(2)).abs() < 1e-12, "{v}");
+        // The fusion forgets the track's error as its offset does.
+        let later = p.unfollowed_variance_rad2(10.2);
+        assert!((later / v - (-2.0f64).exp()).abs() < 1e-9);
+        // Increments the rates explain add nothing.
+        p.on_attitude(0.3, deg(21.0), deg(10.0), Check::Bounded);
+        p.on_attitude(0.4, deg(22.0), deg(10.0), Check::Bounded);
+        let kept = p.unfollowed_variance_rad2(0.4);
+        assert!(kept <= v && kept > 0.9 * v, "{kept} vs {v}");
+        // An ATTITUDE's own noise, not followed, is not a walk: it leaves
+        // the last message's noise, not the sum of their squares.
+        let mut n = YawPropagation::default();
+        n.set_tau_s(10.0);
+        let mut rng = crate::estimator::rng::SplitMix64::new(5);
+        let mut noise = 0.0;
+        for k in 0..200 {
+            noise = deg(0.1) * rng.normal();
+            n.on_attitude(f64::from(k) * 0.05, noise, 0.0, Check::Bounded);
+        }
+        let left = n.unfollowed_variance_rad2(9.95).sqrt();
+        assert!(left < deg(0.5), "{}°", left.to_degrees());
+        assert!((angle::diff(n.yaw(noise), 0.0)).abs() < deg(0.5));
+        // Followed as they are, nothing is left out.
+        let mut f = YawPropagation::default();
+        f.set_tau_s(10.0);
+        f.on_attitude(0.0, 0.0, 0.0, Check::Follow);
+        f.on_attitude(0.2, deg(20.0), 0.0, Check::Follow);
+        assert_eq!(f.unfollowed_variance_rad2(0.2), 0.0);
     }
 
     #[test]

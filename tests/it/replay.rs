@@ -221,6 +221,22 @@ fn a_real_gps_loss_in_the_log_is_detected_within_a_second() {
     assert!(sent.rms.unwrap() <= 1.0, "{sent:?}");
 }
 
+/// The codelever copter's gyro comes at 1.6 Hz, too slow to carry the
+/// heading, so ATTITUDE (5 Hz) carries it. In the snap turn of its first GPS
+/// loss (150° in 1.5 s) the rates at the ATTITUDEs do not explain all of
+/// its increments; what is not followed goes out in σ. One event, so the
+/// 2σ target is asserted and at 1σ only that σ is not too small.
+#[test]
+fn given_a_real_gps_loss_with_attitude_carrying_the_heading_then_sigma_covers_what_it_did_not_follow(
+) {
+    let r = run("codelever_copter_2013-10-13_1658.tlog", &[]);
+    let sent = &r.sent_heading_error_deg;
+    assert!(sent.summary.n >= 60, "{sent:?}");
+    let (c1, c2) = (sent.within_1sigma.unwrap(), sent.within_2sigma.unwrap());
+    assert!(c2 >= 0.93, "within 2σ {c2}");
+    assert!(c1 >= 0.60, "within 1σ {c1}");
+}
+
 #[test]
 fn the_outage_flag_masks_good_gps() {
     let r = run("car-loop_seed1.tlog", &[(300.0, 330.0)]);

@@ -167,7 +167,7 @@ impl Bridge {
             last_sigma_deg: None,
             sent_in_outage: false,
             followed_attitude_t_s: f64::NEG_INFINITY,
-            base: BaseTrack::default(),
+            base: BaseTrack::new(cfg.output.fusion_tau_s),
             base_choice: BaseChoice::default(),
             inertial: Inertial::new(
                 cfg.input.mag_delay_ms.map(|ms| ms * 1e-3),
@@ -453,6 +453,7 @@ impl Bridge {
         self.cfg.output = cfg.output.clone();
         self.cfg.output.component_id = component_id;
         self.fusion.set_tau_s(cfg.output.fusion_tau_s);
+        self.base.set_tau_s(cfg.output.fusion_tau_s);
         self.cfg.readiness = cfg.readiness.clone();
         self.readiness = self.readiness.clone().reconfigured(&cfg.readiness);
     }
