@@ -117,6 +117,15 @@ pub enum Command {
         /// (e.g. 4.5e-4), instead of SITL's drift.
         #[arg(long, value_name = "RAD_S_SQRT_S")]
         gyro_walk: Option<f64>,
+        /// With `--autopilot simple`: σ of ATTITUDE's yaw error while GPS is
+        /// healthy, degrees (a Gauss–Markov process of 20 s; default 0.4; 0: a
+        /// perfect reference).
+        #[arg(long, value_name = "DEG")]
+        attitude_yaw_error_deg: Option<f64>,
+        /// σ of the magnetometer's slow drift on each axis, mG (default: the
+        /// scenario's, 1.5–2; 0: none).
+        #[arg(long, value_name = "MG")]
+        mag_drift_mg: Option<f64>,
         /// `tlog` (telemetry, MAVLink) or `bin` (ArduPilot's onboard DataFlash log).
         #[arg(long, value_enum, default_value_t = LogFormat::Tlog)]
         format: LogFormat,
@@ -484,6 +493,8 @@ fn run_other(cli: Cli) -> anyhow::Result<()> {
             mag_rate_hz,
             mag_delay_ms,
             gyro_walk,
+            attitude_yaw_error_deg,
+            mag_drift_mg,
             format,
             out,
         } => {
@@ -500,6 +511,8 @@ fn run_other(cli: Cli) -> anyhow::Result<()> {
                 gyro: gyro_walk.map_or(sim::GyroError::Sitl, |rad_s_sqrt_s| sim::GyroError::Walk {
                     rad_s_sqrt_s,
                 }),
+                attitude_yaw_error_deg,
+                mag_drift_mgauss: mag_drift_mg,
             };
             let s = simulate(&opts, format, &out)?;
             println!("{}: {}", out.display(), serde_json::to_string(&s)?);

@@ -91,7 +91,20 @@ pub struct SimOptions {
     /// The gyro's error with [`AutopilotKind::Ekf3`] (in RAW_IMU and in the
     /// model's own propagation).
     pub gyro: GyroError,
+    /// σ of the simple autopilot's GPS-aided yaw error (a Gauss–Markov
+    /// process of 20 s), degrees; `None`: [`DEFAULT_ATTITUDE_YAW_ERROR_DEG`].
+    /// 0 makes ATTITUDE a perfect reference while GPS is healthy.
+    pub attitude_yaw_error_deg: Option<f64>,
+    /// σ of the magnetometer's slow drift on each axis (a Gauss–Markov
+    /// process of the scenario's time constant), mG; `None`: the scenario's.
+    pub mag_drift_mgauss: Option<f64>,
 }
+
+/// σ of the simple autopilot's GPS-aided yaw error, degrees.
+pub const DEFAULT_ATTITUDE_YAW_ERROR_DEG: f64 = 0.4;
+/// Largest `attitude_yaw_error_deg` and `mag_drift_mgauss` accepted.
+pub const MAX_ATTITUDE_YAW_ERROR_DEG: f64 = 30.0;
+pub const MAX_MAG_DRIFT_MGAUSS: f64 = 500.0;
 
 /// How the simulated gyro errs.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -121,6 +134,8 @@ impl Default for SimOptions {
             mag_rate_hz: None,
             mag_delay_ms: 0.0,
             gyro: GyroError::Sitl,
+            attitude_yaw_error_deg: None,
+            mag_drift_mgauss: None,
         }
     }
 }
@@ -317,6 +332,12 @@ pub enum SimError {
     InvalidMagDelay(f64),
     #[error("gyro_walk = {0}: must be a finite rad/s/√s between 0 and 0.01")]
     InvalidGyroWalk(f64),
+    #[error(
+        "attitude_yaw_error_deg = {0}: must be between 0 and {MAX_ATTITUDE_YAW_ERROR_DEG} degrees"
+    )]
+    InvalidAttitudeYawError(f64),
+    #[error("mag_drift_mgauss = {0}: must be between 0 and {MAX_MAG_DRIFT_MGAUSS} mG")]
+    InvalidMagDrift(f64),
     #[error("anomalies[{index}] = {start}:{end}:{strength_mgauss}: {reason}")]
     InvalidAnomaly {
         index: usize,
@@ -427,6 +448,16 @@ fn validate(opts: &SimOptions) -> Result<f64, SimError> {
     if let GyroError::Walk { rad_s_sqrt_s } = opts.gyro {
         if !(0.0..=0.01).contains(&rad_s_sqrt_s) {
             return Err(SimError::InvalidGyroWalk(rad_s_sqrt_s));
+        }
+    }
+    if let Some(d) = opts.attitude_yaw_error_deg {
+        if !(0.0..=MAX_ATTITUDE_YAW_ERROR_DEG).contains(&d) {
+            return Err(SimError::InvalidAttitudeYawError(d));
+        }
+    }
+    if let Some(mg) = opts.mag_drift_mgauss {
+        if !(0.0..=MAX_MAG_DRIFT_MGAUSS).contains(&mg) {
+            return Err(SimError::InvalidMagDrift(mg));
         }
     }
     for (index, a) in opts.anomalies.iter().enumerate() {

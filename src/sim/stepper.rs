@@ -157,14 +157,21 @@ impl Simulator {
         let outage_rng = Stream::Outage.rng(seed);
         let power_rng = Stream::Power.rng(seed);
 
+        let mut mag_ranges = spec.mag;
+        if let Some(mg) = opts.mag_drift_mgauss {
+            mag_ranges.drift_sigma_mg = mg;
+        }
         let mag = if perfect_mag {
             MagModel::perfect(DT)
         } else {
-            MagModel::draw(&spec.mag, &field, DT, &mut params_rng)
+            MagModel::draw(&mag_ranges, &field, DT, &mut params_rng)
         };
         let imu = Imu::draw(&spec.imu, &mut params_rng);
         let vehicle = scenario.vehicle(seconds, DT, &mut mission_rng);
-        let att_est = AttitudeEstimator::new(DT, &mut att_rng);
+        let yaw_error_deg = opts
+            .attitude_yaw_error_deg
+            .unwrap_or(super::DEFAULT_ATTITUDE_YAW_ERROR_DEG);
+        let att_est = AttitudeEstimator::new(DT, yaw_error_deg.to_radians(), &mut att_rng);
         let ekf = EkfPosition::new(DT, &mut gps_rng);
         let gps = GpsReceiver::new(DT, &mut gps_rng);
         let battery = Battery::new(spec.battery);

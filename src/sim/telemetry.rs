@@ -44,6 +44,7 @@ fn cdeg(rad: f64) -> u16 {
 /// the truth). Slowly varying Gauss–Markov errors while GPS is healthy; while
 /// it is out the yaw drifts like an uncorrected gyro bias (a few degrees a
 /// minute), and when GPS returns the drift decays back.
+/// `yaw_sigma_rad`: σ of the yaw's Gauss–Markov error while GPS is healthy.
 #[derive(Debug, Clone)]
 pub(crate) struct AttitudeEstimator {
     roll: GaussMarkov,
@@ -57,11 +58,11 @@ pub(crate) struct AttitudeEstimator {
 const YAW_RECOVERY_TAU_S: f64 = 6.0;
 
 impl AttitudeEstimator {
-    pub(crate) fn new(dt: f64, rng: &mut Xoshiro256) -> Self {
+    pub(crate) fn new(dt: f64, yaw_sigma_rad: f64, rng: &mut Xoshiro256) -> Self {
         AttitudeEstimator {
             roll: GaussMarkov::stationary(deg(0.12), 3.0, dt, rng),
             pitch: GaussMarkov::stationary(deg(0.12), 3.0, dt, rng),
-            yaw: GaussMarkov::stationary(deg(0.4), 20.0, dt, rng),
+            yaw: GaussMarkov::stationary(yaw_sigma_rad, 20.0, dt, rng),
             drift_rad: 0.0,
             drift_rate: 0.0,
             was_out: false,

@@ -457,6 +457,24 @@ fn bad_options_are_refused_with_a_reason() {
             "{msg}"
         );
     }
+    for bad in [f64::NAN, -0.1, 31.0] {
+        let mut o = opts(Scenario::CarLoop, Some(10.0), 0);
+        o.attitude_yaw_error_deg = Some(bad);
+        let e = simulate(&o, &mut w).unwrap_err().to_string();
+        assert!(
+            e.starts_with("attitude_yaw_error_deg = ") && e.contains("between 0 and 30"),
+            "{e}"
+        );
+    }
+    for bad in [f64::NAN, -1.0, 501.0] {
+        let mut o = opts(Scenario::CarLoop, Some(10.0), 0);
+        o.mag_drift_mgauss = Some(bad);
+        let e = simulate(&o, &mut w).unwrap_err().to_string();
+        assert!(
+            e.starts_with("mag_drift_mgauss = ") && e.contains("between 0 and 500"),
+            "{e}"
+        );
+    }
     assert_eq!(w.records(), 0, "nothing written for refused options");
 
     for sc in Scenario::ALL {
@@ -473,6 +491,47 @@ fn bad_options_are_refused_with_a_reason() {
     o.outages = vec![(2.0, 6.0), (4.0, 8.0), (100.0, 200.0)];
     let s = simulate(&o, &mut w).unwrap();
     assert_eq!(s.gps_no_fix_records, 30);
+}
+
+/// A perfect reference and a magnetometer that does not drift, for
+/// measuring what each adds to an outage's error and to its σ.
+#[test]
+fn the_reference_error_and_the_drift_can_be_set_and_zero_is_none() {
+    let base = opts(Scenario::CarLoop, Some(120.0), 4);
+    let (default_bytes, d) = run_to_vec(&base);
+    let same = SimOptions {
+        attitude_yaw_error_deg: Some(DEFAULT_ATTITUDE_YAW_ERROR_DEG),
+        mag_drift_mgauss: Some(d.mag_drift_sigma_mgauss),
+        ..base.clone()
+    };
+    assert_eq!(
+        run_to_vec(&same).0,
+        default_bytes,
+        "the defaults, spelt out"
+    );
+    let (_, z) = run_to_vec(&SimOptions {
+        attitude_yaw_error_deg: Some(0.0),
+        mag_drift_mgauss: Some(0.0),
+        ..base
+    });
+    assert_eq!(z.mag_drift_sigma_mgauss, 0.0);
+    assert_eq!(z.mag_drift_max_mgauss, [0.0; 3]);
+    assert!(
+        d.mag_drift_max_mgauss.iter().any(|&m| m > 0.1),
+        "{:?}",
+        d.mag_drift_max_mgauss
+    );
+    // ATTITUDE keeps only its per-message noise (0.05°).
+    assert!(
+        z.attitude_yaw_error_rms_deg < 0.08,
+        "{}",
+        z.attitude_yaw_error_rms_deg
+    );
+    assert!(
+        d.attitude_yaw_error_rms_deg > 0.15,
+        "{}",
+        d.attitude_yaw_error_rms_deg
+    );
 }
 
 #[test]
