@@ -28,7 +28,7 @@ from concurrent.futures import ThreadPoolExecutor
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from evaluate_table import write_section  # noqa: E402
 
-SCENARIOS = ["car-loop", "figure8", "copter-survey", "plane-orbit"]
+SCENARIOS = ["car-loop", "figure8", "copter-survey", "plane-orbit", "rover-course", "rover-gentle"]
 OUTAGE = "360:480"
 SETTINGS = [
     ("as simulated", []),
