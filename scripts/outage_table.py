@@ -58,21 +58,26 @@ def main():
 
 def simulate_and_evaluate(a):
     seeds = [int(s) for s in a.seeds.split(",")]
+    runs = [(f"{sc}_s{seed}_{o.replace(':', '-')}",
+             ["--scenario", sc, "--seed", str(seed), "--outage", o])
+            for sc in SCENARIOS for seed in seeds for o in OUTAGES]
+    return evaluate_simulated(a.bin, runs, MODELS)
+
+
+def evaluate_simulated(binary, runs, models):
+    """Simulates each `(name, simulate arguments)` of `runs` for 620 s as
+    NAME.tlog (both cores), runs `magbridge evaluate` on them all with
+    `models`, and returns its JSON rows."""
     with tempfile.TemporaryDirectory() as d:
-        jobs = []
-        for sc in SCENARIOS:
-            for seed in seeds:
-                for o in OUTAGES:
-                    out = os.path.join(d, f"{sc}_s{seed}_{o.replace(':', '-')}.tlog")
-                    jobs.append([a.bin, "simulate", "--scenario", sc, "--seed", str(seed),
-                                 "--seconds", "620", "--outage", o, "--out", out])
+        jobs = [[binary, "simulate", "--seconds", "620", *args,
+                 "--out", os.path.join(d, name + ".tlog")] for name, args in runs]
         with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as ex:
             for r in ex.map(lambda j: subprocess.run(j, capture_output=True), jobs):
                 if r.returncode != 0:
                     sys.exit(r.stderr.decode())
         js = os.path.join(d, "eval.json")
         logs = sorted(os.path.join(d, f) for f in os.listdir(d) if f.endswith(".tlog"))
-        subprocess.run([a.bin, "evaluate", *logs, "--models", ",".join(MODELS), "--json", js],
+        subprocess.run([binary, "evaluate", *logs, "--models", ",".join(models), "--json", js],
                        check=True, capture_output=True)
         with open(js) as f:
             return json.load(f)

@@ -17,16 +17,13 @@ usage: scripts/sigma_sources.py [--seeds 31,32,33] [--bin target/release/magbrid
            [--write docs/accuracy.md [--section sigma_sources]]
 """
 import argparse
-import json
 import math
 import os
-import subprocess
 import sys
-import tempfile
-from concurrent.futures import ThreadPoolExecutor
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from evaluate_table import write_section  # noqa: E402
+from outage_table import evaluate_simulated  # noqa: E402
 
 SCENARIOS = ["car-loop", "figure8", "copter-survey", "plane-orbit", "rover-course", "rover-gentle"]
 OUTAGE = "360:480"
@@ -45,27 +42,12 @@ def main():
     ap.add_argument("--section", default="sigma_sources")
     a = ap.parse_args()
     seeds = [int(s) for s in a.seeds.split(",")]
+    runs = [(f"{k}_{sc}_s{seed}", ["--scenario", sc, "--seed", str(seed), "--outage", OUTAGE] + extra)
+            for k, (_, extra) in enumerate(SETTINGS) for sc in SCENARIOS for seed in seeds]
     rows = {}
-    with tempfile.TemporaryDirectory() as d:
-        jobs = []
-        for k, (_, extra) in enumerate(SETTINGS):
-            for sc in SCENARIOS:
-                for seed in seeds:
-                    out = os.path.join(d, f"{k}_{sc}_s{seed}.tlog")
-                    jobs.append([a.bin, "simulate", "--scenario", sc, "--seed", str(seed),
-                                 "--seconds", "620", "--outage", OUTAGE, "--out", out] + extra)
-        with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as ex:
-            for r in ex.map(lambda j: subprocess.run(j, capture_output=True), jobs):
-                if r.returncode != 0:
-                    sys.exit(r.stderr.decode())
-        js = os.path.join(d, "eval.json")
-        logs = sorted(os.path.join(d, f) for f in os.listdir(d) if f.endswith(".tlog"))
-        subprocess.run([a.bin, "evaluate", *logs, "--models", "field", "--json", js],
-                       check=True, capture_output=True)
-        with open(js) as f:
-            for r in json.load(f):
-                k, sc, _ = os.path.basename(r["log"]).split("_")
-                rows.setdefault((int(k), sc), []).append(r)
+    for r in evaluate_simulated(a.bin, runs, ["field"]):
+        k, sc, _ = os.path.basename(r["log"]).split("_")
+        rows.setdefault((int(k), sc), []).append(r)
     body = table(rows)
     sys.stdout.write(body)
     if a.write:
