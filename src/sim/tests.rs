@@ -457,23 +457,28 @@ fn bad_options_are_refused_with_a_reason() {
             "{msg}"
         );
     }
-    for bad in [f64::NAN, -0.1, 31.0] {
-        let mut o = opts(Scenario::CarLoop, Some(10.0), 0);
-        o.attitude_yaw_error_deg = Some(bad);
-        let e = simulate(&o, &mut w).unwrap_err().to_string();
-        assert!(
-            e.starts_with("attitude_yaw_error_deg = ") && e.contains("between 0 and 30"),
-            "{e}"
-        );
-    }
-    for bad in [f64::NAN, -1.0, 501.0] {
-        let mut o = opts(Scenario::CarLoop, Some(10.0), 0);
-        o.mag_drift_mgauss = Some(bad);
-        let e = simulate(&o, &mut w).unwrap_err().to_string();
-        assert!(
-            e.starts_with("mag_drift_mgauss = ") && e.contains("between 0 and 500"),
-            "{e}"
-        );
+    type Set = fn(&mut SimOptions, f64);
+    let levels: [(&str, Set, [f64; 3], &str); 2] = [
+        (
+            "attitude_yaw_error_deg = ",
+            |o, v| o.attitude_yaw_error_deg = Some(v),
+            [f64::NAN, -0.1, 31.0],
+            "between 0 and 30",
+        ),
+        (
+            "mag_drift_mgauss = ",
+            |o, v| o.mag_drift_mgauss = Some(v),
+            [f64::NAN, -1.0, 501.0],
+            "between 0 and 500",
+        ),
+    ];
+    for (field, set, bads, range) in levels {
+        for bad in bads {
+            let mut o = opts(Scenario::CarLoop, Some(10.0), 0);
+            set(&mut o, bad);
+            let e = simulate(&o, &mut w).unwrap_err().to_string();
+            assert!(e.starts_with(field) && e.contains(range), "{e}");
+        }
     }
     assert_eq!(w.records(), 0, "nothing written for refused options");
 
