@@ -47,11 +47,16 @@ def main():
             rows = json.load(f)
     else:
         rows = simulate_and_evaluate(a)
-    body = table(rows, a.default_model)
+    publish(table(rows, a.default_model), a, "outage_table.py", "11,12,13,14,15,16")
+
+
+def publish(body, a, script, default_seeds):
+    """Prints the table and, with `--write`, puts it into the doc stamped
+    with the command that made it."""
     sys.stdout.write(body)
     if a.write:
-        command = "python3 scripts/outage_table.py"
-        if a.seeds != "11,12,13,14,15,16":
+        command = "python3 scripts/" + script
+        if a.seeds != default_seeds:
             command += " --seeds " + a.seeds
         write_section(a.write, a.section, body, command)
 

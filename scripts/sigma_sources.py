@@ -22,8 +22,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from evaluate_table import write_section  # noqa: E402
-from outage_table import evaluate_simulated  # noqa: E402
+from outage_table import evaluate_simulated, publish  # noqa: E402
 
 SCENARIOS = ["car-loop", "figure8", "copter-survey", "plane-orbit", "rover-course", "rover-gentle"]
 OUTAGE = "360:480"
@@ -48,13 +47,7 @@ def main():
     for r in evaluate_simulated(a.bin, runs, ["field"]):
         k, sc, _ = os.path.basename(r["log"]).split("_")
         rows.setdefault((int(k), sc), []).append(r)
-    body = table(rows)
-    sys.stdout.write(body)
-    if a.write:
-        command = "python3 scripts/sigma_sources.py"
-        if a.seeds != "31,32,33":
-            command += " --seeds " + a.seeds
-        write_section(a.write, a.section, body, command)
+    publish(table(rows), a, "sigma_sources.py", "31,32,33")
 
 
 def table(rows):
