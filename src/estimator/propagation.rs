@@ -170,11 +170,6 @@ impl BaseTrack {
         self.anchor.is_some()
     }
 
-    /// Whether the gyro carries the track to `t_s` (it may not reach it).
-    pub fn gyro_reaches(&self, t_s: f64, carry: impl Fn(YawAt, f64) -> Option<YawAt>) -> bool {
-        self.anchor.and_then(|a| carry(a, t_s)).is_some()
-    }
-
     /// The track at `t_s` when ATTITUDE's yaw there is `attitude_yaw_rad`;
     /// `carry` is the gyro's (see [`crate::estimator::gyro_yaw::GyroYaw::carry`]).
     /// Where the gyro does not reach, the propagated ATTITUDE yaw.
@@ -184,9 +179,20 @@ impl BaseTrack {
         attitude_yaw_rad: f64,
         carry: impl Fn(YawAt, f64) -> Option<YawAt>,
     ) -> f64 {
-        self.anchor
-            .and_then(|a| carry(a, t_s))
-            .map_or_else(|| self.propagation.yaw(attitude_yaw_rad), |y| y.yaw_rad)
+        self.yaw_by(t_s, attitude_yaw_rad, carry).0
+    }
+
+    /// [`Self::yaw`], and whether the gyro carried it (it may not reach `t_s`).
+    pub fn yaw_by(
+        &self,
+        t_s: f64,
+        attitude_yaw_rad: f64,
+        carry: impl Fn(YawAt, f64) -> Option<YawAt>,
+    ) -> (f64, bool) {
+        self.anchor.and_then(|a| carry(a, t_s)).map_or_else(
+            || (self.propagation.yaw(attitude_yaw_rad), false),
+            |y| (y.yaw_rad, true),
+        )
     }
 
     /// GPS stopped being healthy: from `t_s` (ATTITUDE's yaw then

@@ -94,16 +94,16 @@ impl Bridge {
             .filter(|r| r.abs() <= MAX_GYRO_RATE_RAD_S)
             .unwrap_or(0.0);
         let inertial = &self.inertial;
-        let yaw_now = self
+        let (yaw_now, by_gyro) = self
             .base
-            .yaw(now, att.yaw_rad + rate * dt, |a, t| inertial.carry(a, t));
+            .yaw_by(now, att.yaw_rad + rate * dt, |a, t| inertial.carry(a, t));
         let (yaw, var) = self.fusion.heading(now, yaw_now)?;
         // The fused offset is a mean of heading minus track weighted over
         // τ, and its rate follows a constant drift: a gyro carrying the
         // track brings what else it does over those lags into it; ATTITUDE
         // carrying it, what the track did not follow of its increments.
         let tau = self.cfg.output.fusion_tau_s;
-        let carry = if self.base.gyro_reaches(now, |a, t| inertial.carry(a, t)) && tau > 0.0 {
+        let carry = if by_gyro && tau > 0.0 {
             inertial
                 .gyro_fused_wander_variance(now, tau)
                 .filter(|v| v.is_finite() && *v >= 0.0)
