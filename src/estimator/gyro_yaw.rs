@@ -150,6 +150,11 @@ struct Mark {
     c: f64,
     /// Integration variance accumulated, rad².
     v: f64,
+    /// The same as the carry claims it: on steps short enough to show how
+    /// the rate moved, the rate's noise as measured (`sample_noise_rad2_s2`,
+    /// at least the configured walk) in place of the trapezoid's bound, which
+    /// takes a fast but smooth change of rate for noise; rad².
+    w: f64,
     /// The yaw rate and bias coefficient at this sample, for extrapolation.
     rate: f64,
     coef: f64,
@@ -175,8 +180,19 @@ pub struct GyroYaw {
     walk_scale: f64,
     /// Running mean of the normalised squared innovations.
     nis_mean: f64,
+    /// The variance of one rate sample's error, (rad/s)², measured from how
+    /// far each sample lies off the line through its neighbours; `None`
+    /// before the first three samples close enough together.
+    sample_noise_rad2_s2: Option<f64>,
+    noise_samples: u32,
     counters: GyroYawCounters,
 }
+
+/// Memory of the measured rate noise, s.
+const NOISE_MEMORY_S: f64 = 10.0;
+/// Steps longer than this do not show what the rate did between samples:
+/// the trapezoid's bound is kept for them.
+const MAX_SMOOTH_STEP_S: f64 = 0.1;
 
 /// The bias walk grows at most to this many times the configured one.
 const MAX_WALK_SCALE: f64 = 50.0;
@@ -211,6 +227,8 @@ impl GyroYaw {
             integrated_rad: 0.0,
             last_reference_s: None,
             rejections_in_a_row: 0,
+            sample_noise_rad2_s2: None,
+            noise_samples: 0,
             counters: GyroYawCounters::default(),
         }
     }
@@ -300,6 +318,7 @@ impl GyroYaw {
                 g: 0.0,
                 c: 0.0,
                 v: 0.0,
+                w: 0.0,
                 rate,
                 coef,
             });
@@ -318,6 +337,7 @@ impl GyroYaw {
                 g: 0.0,
                 c: 0.0,
                 v: 0.0,
+                w: 0.0,
                 rate,
                 coef,
             });
@@ -328,12 +348,19 @@ impl GyroYaw {
         let dc = 0.5 * (last.coef + coef) * dt;
         // The trapezoid is exact for a rate linear in time; a rate that turned
         // within the step is off by up to its change over the step.
-        let dv = self.config.arw_rad_sqrt_s.powi(2) * dt + ((rate - last.rate) * dt).powi(2) / 12.0;
+        let bound = ((rate - last.rate) * dt).powi(2) / 12.0;
+        let dv = self.config.arw_rad_sqrt_s.powi(2) * dt + bound;
+        let walk = self.config.arw_rad_sqrt_s.powi(2) * dt;
+        let dw = match self.measure_sample_noise(t_s, rate) {
+            Some(n) if dt <= MAX_SMOOTH_STEP_S => walk.max(n * dt * dt),
+            _ => dv,
+        };
         self.marks.push_back(Mark {
             t_s,
             g: last.g + dg,
             c: last.c + dc,
             v: last.v + dv,
+            w: last.w + dw,
             rate,
             coef,
         });
@@ -511,27 +538,69 @@ impl GyroYaw {
     /// last minutes weighted `e^(−lag/τ)`, and a filter that follows a
     /// constant drift on its own keeps only this. An increment `s` seconds
     /// before `t_s` is in the carry of every sample older than it, a share
-    /// `e^(−s/τ)` of the weight: its variance counts `e^(−2s/τ)` (a walk's
-    /// `q·τ` over the last τ becomes `q·τ/2`), the turning a scale error
-    /// multiplies `e^(−s/τ)`. `None` where the history does not reach `t_s`.
+    /// `e^(−s/τ)` of the weight: its variance (`W`, the noise as measured)
+    /// counts `e^(−2s/τ)` (a walk's `q·τ` over the last τ becomes `q·τ/2`),
+    /// the turning a scale error multiplies `e^(−s/τ)`. `None` where the
+    /// history does not reach `t_s`.
     pub fn fused_wander_variance(&self, t_s: f64, tau_s: f64) -> Option<f64> {
-        let (g_now, _, v_now) = self.cumulative_at(t_s)?;
+        let (noise, turning) = self.fused_noise_and_turning(t_s, tau_s)?;
         if !(tau_s.is_finite() && tau_s > 0.0) {
             return Some(0.0);
         }
-        let (mut prev_t, mut prev_g, mut prev_v) = (t_s, g_now, v_now);
+        let walk = self.bias_walk().powi(2) * tau_s.powi(3) / 3.0;
+        Some(noise + (self.p[2][2] * turning * turning).max(0.0) + walk)
+    }
+
+    /// The integrated noise (`W`, weighted `e^(−2s/τ)`) and the turning
+    /// (weighted `e^(−s/τ)`) in the carry to `t_s`.
+    fn fused_noise_and_turning(&self, t_s: f64, tau_s: f64) -> Option<(f64, f64)> {
+        let (g_now, _, _) = self.cumulative_at(t_s)?;
+        let w_now = self.carry_variance_at(t_s)?;
+        if !(tau_s.is_finite() && tau_s > 0.0) {
+            return Some((0.0, 0.0));
+        }
+        let (mut prev_t, mut prev_g, mut prev_w) = (t_s, g_now, w_now);
         let (mut noise, mut turning) = (0.0, 0.0);
         for m in self.marks.iter().rev().skip_while(|m| m.t_s > t_s) {
-            let w = (-(t_s - 0.5 * (prev_t + m.t_s)) / tau_s).exp();
-            noise += (prev_v - m.v).max(0.0) * w * w;
-            turning += (prev_g - m.g) * w;
-            (prev_t, prev_g, prev_v) = (m.t_s, m.g, m.v);
+            let k = (-(t_s - 0.5 * (prev_t + m.t_s)) / tau_s).exp();
+            noise += (prev_w - m.w).max(0.0) * k * k;
+            turning += (prev_g - m.g) * k;
+            (prev_t, prev_g, prev_w) = (m.t_s, m.g, m.w);
             if t_s - m.t_s > 5.0 * tau_s {
                 break;
             }
         }
-        let walk = self.bias_walk().powi(2) * tau_s.powi(3) / 3.0;
-        Some(noise + (self.p[2][2] * turning * turning).max(0.0) + walk)
+        Some((noise, turning))
+    }
+
+    /// The error variance of one rate sample, (rad/s)², updated with a new
+    /// sample at `t_s`: the middle one of the last three lies off the line
+    /// through its neighbours by its own error less theirs interpolated, a
+    /// variance `1 + a² + b²` times one sample's for white noise (`a`, `b`
+    /// the interpolation weights). The rate's own curvature counts as
+    /// noise; so does a vibration the gyro sees. Steps longer than
+    /// `MAX_SMOOTH_STEP_S` are not measured.
+    fn measure_sample_noise(&mut self, t_s: f64, rate: f64) -> Option<f64> {
+        let n = self.marks.len();
+        if n >= 2 {
+            let (m0, m1) = (self.marks[n - 2], self.marks[n - 1]);
+            let span = t_s - m0.t_s;
+            if span > 0.0
+                && t_s - m1.t_s <= MAX_SMOOTH_STEP_S
+                && m1.t_s - m0.t_s <= MAX_SMOOTH_STEP_S
+            {
+                let a = (t_s - m1.t_s) / span;
+                let b = 1.0 - a;
+                let off = m1.rate - (a * m0.rate + b * rate);
+                let sample = off * off / (1.0 + a * a + b * b);
+                self.noise_samples = self.noise_samples.saturating_add(1);
+                let w = (1.0 / f64::from(self.noise_samples))
+                    .max(1.0 - (-(t_s - m1.t_s) / NOISE_MEMORY_S).exp());
+                let prev = self.sample_noise_rad2_s2.unwrap_or(sample);
+                self.sample_noise_rad2_s2 = Some(prev + w * (sample - prev));
+            }
+        }
+        self.sample_noise_rad2_s2
     }
 
     /// The increment from `t0_s` to the last gyro sample.
@@ -551,6 +620,20 @@ impl GyroYaw {
             yaw_rad: angle::wrap_pi(anchor.yaw_rad + inc.yaw_rad),
             variance_rad2: anchor.variance_rad2.max(0.0) + inc.variance_rad2,
         })
+    }
+
+    /// `W` at `t_s`, as [`Self::cumulative_at`] has `V`: the measured noise
+    /// inside the history, the configured walk past its end.
+    fn carry_variance_at(&self, t_s: f64) -> Option<f64> {
+        let (_, _, v) = self.cumulative_at(t_s)?;
+        let last = self.marks.back()?;
+        if t_s >= last.t_s {
+            return Some(last.w + (v - last.v));
+        }
+        let i = self.marks.partition_point(|m| m.t_s <= t_s);
+        let (m0, m1) = (self.marks.get(i.checked_sub(1)?)?, self.marks.get(i)?);
+        let k = (t_s - m0.t_s) / (m1.t_s - m0.t_s);
+        Some(m0.w + k * (m1.w - m0.w))
     }
 
     /// `(G, C, V)` at `t_s`: interpolated inside the history, extrapolated
@@ -679,6 +762,59 @@ mod tests {
         let noise = g.fused_wander_variance(200.0, tau).unwrap() - walk;
         let half = arw * arw * tau / 2.0;
         assert!((noise / half - 1.0).abs() < 0.01, "{noise} vs {half}");
+    }
+
+    /// The noise part of the carry at 200 s (fusion τ 15 s) of a level
+    /// vehicle whose yaw rate, sampled at 20 Hz, is `rate(t)`, and what the
+    /// trapezoid's bound `(Δrate·dt)²/12` a step would have made of it.
+    fn carried_noise(mut rate: impl FnMut(f64) -> f64) -> (f64, f64) {
+        let tau: f64 = 15.0;
+        let mut g = GyroYaw::default();
+        let mut bound = 0.0;
+        let mut last: Option<f64> = None;
+        for k in 0..=4000 {
+            let t = f64::from(k) * 0.05;
+            let r = rate(t);
+            g.propagate(t, [0.0, 0.0, r], 0.0, 0.0);
+            if let Some(p) = last {
+                let w = (-(200.0 - (t - 0.025)) / tau).exp();
+                bound += ((r - p) * 0.05f64).powi(2) / 12.0 * w * w;
+            }
+            last = Some(r);
+        }
+        (g.fused_noise_and_turning(200.0, tau).unwrap().0, bound)
+    }
+
+    /// What the configured walk alone gives over a long history.
+    fn configured_noise() -> f64 {
+        let (tau, arw): (f64, f64) = (15.0, GyroYawConfig::default().arw_rad_sqrt_s);
+        arw * arw * tau / 2.0
+    }
+
+    #[test]
+    fn given_a_smooth_fast_changing_turn_then_the_carry_claims_the_configured_walk_not_the_trapezoids_bound(
+    ) {
+        // S-curves: ±60°/s, a period of 3 s: the rate changes by up to
+        // 6°/s a step, smoothly.
+        let (noise, bound) =
+            carried_noise(|t| deg(60.0) * (2.0 * std::f64::consts::PI * t / 3.0).sin());
+        let walk = configured_noise();
+        assert!(bound > 5.0 * walk, "the bound {bound} vs the walk {walk}");
+        assert!((noise / walk - 1.0).abs() < 0.02, "{noise} vs {walk}");
+    }
+
+    #[test]
+    fn given_a_noisy_gyro_then_the_carry_claims_its_measured_noise() {
+        // 20 mrad/s of white noise a sample at 20 Hz: a walk of
+        // 0.02·√0.05 = 4.5e-3 rad/√s, 4.5 times the configured one.
+        let mut rng = crate::estimator::rng::Xoshiro256::new(7, 0);
+        let (noise, _) = carried_noise(|_| 0.02 * rng.normal());
+        let expected = 0.02f64.powi(2) * 0.05 * 15.0 / 2.0;
+        assert!(expected > 10.0 * configured_noise());
+        assert!(
+            (noise / expected - 1.0).abs() < 0.25,
+            "{noise} vs {expected}"
+        );
     }
 
     #[test]
