@@ -117,13 +117,10 @@ fn plane_orbit_uncertainty_meets_the_2_sigma_target() {
 }
 
 #[test]
-fn rover_course_uncertainty_meets_the_2_sigma_target() {
-    assert_coverage(Scenario::RoverCourse, 0.60..=0.97);
-}
-
-#[test]
-fn rover_gentle_uncertainty_meets_the_2_sigma_target() {
-    assert_coverage(Scenario::RoverGentle, 0.60..=0.97);
+fn the_rover_courses_uncertainty_meets_the_2_sigma_target() {
+    for scenario in Scenario::COURSES {
+        assert_coverage(scenario, 0.60..=0.97);
+    }
 }
 
 /// Every scenario simulated as `base` does and distorted by `iron`: the
