@@ -348,9 +348,8 @@ impl GyroYaw {
         let dc = 0.5 * (last.coef + coef) * dt;
         // The trapezoid is exact for a rate linear in time; a rate that turned
         // within the step is off by up to its change over the step.
-        let bound = ((rate - last.rate) * dt).powi(2) / 12.0;
-        let dv = self.config.arw_rad_sqrt_s.powi(2) * dt + bound;
         let walk = self.config.arw_rad_sqrt_s.powi(2) * dt;
+        let dv = walk + ((rate - last.rate) * dt).powi(2) / 12.0;
         let dw = match self.measure_sample_noise(t_s, rate) {
             Some(n) if dt <= MAX_SMOOTH_STEP_S => walk.max(n * dt * dt),
             _ => dv,
@@ -554,8 +553,7 @@ impl GyroYaw {
     /// The integrated noise (`W`, weighted `e^(−2s/τ)`) and the turning
     /// (weighted `e^(−s/τ)`) in the carry to `t_s`.
     fn fused_noise_and_turning(&self, t_s: f64, tau_s: f64) -> Option<(f64, f64)> {
-        let (g_now, _, _) = self.cumulative_at(t_s)?;
-        let w_now = self.carry_variance_at(t_s)?;
+        let (g_now, _, _, w_now) = self.cumulative_at(t_s)?;
         if !(tau_s.is_finite() && tau_s > 0.0) {
             return Some((0.0, 0.0));
         }
@@ -622,23 +620,10 @@ impl GyroYaw {
         })
     }
 
-    /// `W` at `t_s`, as [`Self::cumulative_at`] has `V`: the measured noise
-    /// inside the history, the configured walk past its end.
-    fn carry_variance_at(&self, t_s: f64) -> Option<f64> {
-        let (_, _, v) = self.cumulative_at(t_s)?;
-        let last = self.marks.back()?;
-        if t_s >= last.t_s {
-            return Some(last.w + (v - last.v));
-        }
-        let i = self.marks.partition_point(|m| m.t_s <= t_s);
-        let (m0, m1) = (self.marks.get(i.checked_sub(1)?)?, self.marks.get(i)?);
-        let k = (t_s - m0.t_s) / (m1.t_s - m0.t_s);
-        Some(m0.w + k * (m1.w - m0.w))
-    }
-
-    /// `(G, C, V)` at `t_s`: interpolated inside the history, extrapolated
-    /// with the last rate a little past its end.
-    fn cumulative_at(&self, t_s: f64) -> Option<(f64, f64, f64)> {
+    /// `(G, C, V, W)` at `t_s`: interpolated inside the history,
+    /// extrapolated with the last rate (and the configured walk) a little
+    /// past its end.
+    fn cumulative_at(&self, t_s: f64) -> Option<(f64, f64, f64, f64)> {
         if !t_s.is_finite() {
             return None;
         }
@@ -657,13 +642,19 @@ impl GyroYaw {
                 last.g + last.rate * tau,
                 last.c + last.coef * tau,
                 last.v + v,
+                last.w + v,
             ));
         }
         let i = self.marks.partition_point(|m| m.t_s <= t_s);
         let (m0, m1) = (self.marks.get(i.checked_sub(1)?)?, self.marks.get(i)?);
         let w = (t_s - m0.t_s) / (m1.t_s - m0.t_s);
         let lerp = |a: f64, b: f64| a + w * (b - a);
-        Some((lerp(m0.g, m1.g), lerp(m0.c, m1.c), lerp(m0.v, m1.v)))
+        Some((
+            lerp(m0.g, m1.g),
+            lerp(m0.c, m1.c),
+            lerp(m0.v, m1.v),
+            lerp(m0.w, m1.w),
+        ))
     }
 
     fn tidy(&mut self) {
