@@ -53,7 +53,7 @@ def main():
         logs = sorted(glob.glob(os.path.join(shared, "sitl", "*.tlog"))) + sorted(
             glob.glob(os.path.join(shared, "real", "*.tlog"))
         )
-    print("| log | truth | masked window (s) | raw RMS | compensated RMS | sent RMS / max | sent | within 1σ / 2σ | ready after (s) |")
+    print("| log | truth | masked window (s) | raw RMS | compensated RMS | sent RMS / max | sent in outage | within 1σ / 2σ | ready after (s) |")
     print("|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for log in logs:
@@ -72,7 +72,7 @@ def main():
             print("| %s | %s | %.0f–%.0f | %s | %s | %s / %s | %d | %s / %s | %s |" % (
                 name, r["truth"], w[0], dur, fmt(e["raw"]["outage"]["rms"]),
                 fmt(e["compensated"]["outage"]["rms"]), fmt(s["rms"]), fmt(s["max_abs"]),
-                r["sent"].get("VISION_POSITION_ESTIMATE", 0),
+                s["n"],
                 share(s["within_1sigma"]), share(s["within_2sigma"]),
                 fmt(r["time_to_ready_s"])))
 
