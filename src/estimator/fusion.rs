@@ -6,6 +6,7 @@ use crate::estimator::ageing::Ageing;
 use crate::estimator::ageing::AgeingCurve;
 use crate::estimator::angle;
 use crate::estimator::compensator::Estimate;
+use crate::estimator::readiness::Standing;
 
 /// Carries a heading between magnetometer samples with the autopilot's yaw.
 ///
@@ -16,11 +17,14 @@ use crate::estimator::compensator::Estimate;
 /// yaw drift) with a critically damped alpha-beta filter of time constant
 /// `tau_s`: the offset is the mean of the samples' `z` weighted by their
 /// inverse variance and by `e^(−age/τ)` (α = w / Σw; for samples of equal
-/// variance α = 1 − e^(−dt/τ)), so that an anomalous sample, or one of a
-/// model still learning, counts for less; β = α²/(2 − α) / 10, α at most
+/// variance α = 1 − e^(−dt/τ)), so that an anomalous sample counts for
+/// less; β = α²/(2 − α) / 10, α at most
 /// the equal-variance one: the rate is learned ten times slower than the
 /// offset, so that heading-dependent residuals met while turning are not
-/// taken for drift. The output `ψ_att + o` (ψ_att: the propagated yaw, see
+/// taken for drift. Both start again at the first sample of a model that
+/// has learned (readiness's rules that do not depend on the input): before,
+/// its variance measures nothing yet, and its convergence is not drift.
+/// The output `ψ_att + o` (ψ_att: the propagated yaw, see
 /// [`crate::estimator::propagation`]) is continuous between magnetometer samples,
 /// averages their noise and heading-dependent residuals over τ, and
 /// follows a constant drift without lag.
@@ -53,6 +57,10 @@ pub struct HeadingFusion {
     ageing: Option<AgeingCurve>,
     last_trained_t_s: Option<f64>,
     extra_variance_rad2: f64,
+    /// Whether the last sample came from a model that had learned enough
+    /// to be judged by its own variance.
+    #[serde(default)]
+    learned: bool,
 }
 
 /// Memory of the fused/per-sample variance ratio, seconds.
@@ -80,6 +88,7 @@ impl HeadingFusion {
             ageing: None,
             last_trained_t_s: None,
             extra_variance_rad2: 0.0,
+            learned: false,
         }
     }
 
@@ -105,7 +114,8 @@ impl HeadingFusion {
     }
 
     /// `trained`: `attitude_yaw_rad` is the GPS-aided reference the model
-    /// just trained on.
+    /// just trained on. `standing`: errors are scored where the model is
+    /// ready at this input.
     /// `extra_variance_rad2`: a systematic part (a field anomaly) that the
     /// fusion cannot average away.
     pub fn update(
@@ -114,16 +124,23 @@ impl HeadingFusion {
         est: &Estimate,
         attitude_yaw_rad: f64,
         trained: bool,
-        ready: bool,
+        standing: Standing,
         extra_variance_rad2: f64,
     ) {
+        let learned = standing != Standing::Learning;
         // Errors are scored once the model is ready: before, they are those
         // of a model still learning, and would hold the means up for minutes.
-        let scored = trained && ready;
+        let scored = trained && standing == Standing::Ready;
         let z = angle::diff(est.heading_rad, attitude_yaw_rad);
         if !z.is_finite() {
             return;
         }
+        // A fit that has seen little may claim a fraction of a degree and
+        // would outweigh the learned model's samples for minutes.
+        if learned && !self.learned {
+            self.offset_rad = None;
+        }
+        self.learned = learned;
         match self.offset_rad {
             Some(prev) if self.tau_s > 0.0 && t_s > self.last_t_s => {
                 let dt = t_s - self.last_t_s;
@@ -225,7 +242,7 @@ mod tests {
                     heading_rad: angle::wrap_pi(truth + 0.5f64.to_radians() * rng.normal()),
                     variance_rad2: 0.5f64.to_radians().powi(2),
                 };
-                f.update(t, &est, att, false, true, 0.0);
+                f.update(t, &est, att, false, Standing::Ready, 0.0);
             }
             let (yaw, var) = f.heading(t, att).unwrap();
             assert!(var > 0.0 && var.is_finite());
@@ -270,7 +287,7 @@ mod tests {
                 heading_rad: 1.0 + 1f64.to_radians() * rng.normal(),
                 variance_rad2: var,
             };
-            f.update(t, &est, 1.0, true, true, 0.0);
+            f.update(t, &est, 1.0, true, Standing::Ready, 0.0);
         }
         // White noise of 1° averaged over 5 s of 10 Hz samples: about a tenth.
         let (_, v) = f.heading(300.0, 1.0).unwrap();
@@ -281,5 +298,49 @@ mod tests {
             later > fresh,
             "ten minutes without training: more uncertain"
         );
+    }
+
+    /// A model that claims 0.2° for its first minute while it is 8° off
+    /// and learning (a fit that has seen little), then has learned: right
+    /// within 0.3°, saying 3°. The fused heading 30 s after, degrees off.
+    fn error_after_an_overconfident_start(learned_from_s: f64) -> f64 {
+        let mut f = HeadingFusion::new(15.0);
+        let mut rng = crate::estimator::rng::SplitMix64::new(6);
+        let mut last = 0.0;
+        for k in 0..900 {
+            let t = k as f64 * 0.1;
+            let learned = t >= learned_from_s;
+            let (err, sigma) = if t < 60.0 {
+                // Converging: 8° off at first, less and less.
+                ((8.0 * (1.0 - t / 60.0)).to_radians(), 0.2f64.to_radians())
+            } else {
+                (0.3f64.to_radians() * rng.normal(), 3f64.to_radians())
+            };
+            let est = Estimate {
+                heading_rad: 1.0 + err,
+                variance_rad2: sigma * sigma,
+            };
+            let standing = if learned {
+                Standing::Ready
+            } else {
+                Standing::Learning
+            };
+            f.update(t, &est, 1.0, learned, standing, 0.0);
+            last = angle::diff(f.heading(t, 1.0).unwrap().0, 1.0);
+        }
+        last.abs().to_degrees()
+    }
+
+    #[test]
+    fn given_a_model_overconfident_before_it_has_learned_then_the_learned_models_heading_is_followed(
+    ) {
+        // Learned at 60 s: what came before is not carried past it.
+        let err = error_after_an_overconfident_start(60.0);
+        assert!(err < 0.3, "{err}°");
+        // Carried, the first minute's small variances outweigh three
+        // degrees' samples for minutes, and the drift learned from the
+        // convergence runs on: 1.2° off.
+        let carried = error_after_an_overconfident_start(0.0);
+        assert!(carried > 1.0, "{carried}°");
     }
 }

@@ -31,6 +31,18 @@ use serde::{Deserialize, Serialize};
 
 use crate::estimator::config_check::{check_range, ConfigError};
 
+/// How far a model has come, as readiness judges it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Standing {
+    /// The rules that do not depend on the input fail: its variance is not
+    /// yet a measure of anything.
+    Learning,
+    /// Learned, but not ready at this input.
+    Learned,
+    /// Ready at this input.
+    Ready,
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct ReadinessConfig {
@@ -388,6 +400,17 @@ impl Readiness {
     }
 
     pub const SETTLED_SECTORS: usize = 8;
+
+    /// How far the model has come at the newest input.
+    pub fn standing(&self) -> Standing {
+        if self.verdict().is_ok() {
+            Standing::Ready
+        } else if self.learned().is_ok() {
+            Standing::Learned
+        } else {
+            Standing::Learning
+        }
+    }
 
     /// The rules that do not depend on the input: samples, sectors where
     /// asked for, the innovations.

@@ -308,7 +308,7 @@ impl Bridge {
                 &compensated,
                 base,
                 trained && outcome_accepted,
-                self.readiness.verdict().is_ok(),
+                self.readiness.standing(),
                 anomaly_variance_rad2,
             );
         }
