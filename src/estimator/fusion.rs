@@ -18,13 +18,13 @@ use crate::estimator::readiness::Standing;
 /// `tau_s`: the offset is the mean of the samples' `z` weighted by their
 /// inverse variance and by `e^(−age/τ)` (α = w / Σw; for samples of equal
 /// variance α = 1 − e^(−dt/τ)), so that an anomalous sample counts for
-/// less; β = α²/(2 − α) / 10, α at most
-/// the equal-variance one: the rate is learned ten times slower than the
-/// offset, so that heading-dependent residuals met while turning are not
-/// taken for drift. Both start again at the first sample of a model that
-/// has learned (readiness's rules that do not depend on the input): before,
-/// its variance measures nothing yet, and its convergence is not drift.
-/// The output `ψ_att + o` (ψ_att: the propagated yaw, see
+/// less; β = α²/(2 − α) / 10, α at most the equal-variance one: the rate is
+/// learned ten times slower than the offset, so that heading-dependent
+/// residuals met while turning are not taken for drift. Both start again at
+/// the first sample of a model that has learned (readiness's rules that do
+/// not depend on the input): before, its variance measures nothing yet, and
+/// its convergence is not drift. The output `ψ_att + o` (ψ_att: the
+/// propagated yaw, see
 /// [`crate::estimator::propagation`]) is continuous between magnetometer samples,
 /// averages their noise and heading-dependent residuals over τ, and
 /// follows a constant drift without lag.
