@@ -57,8 +57,8 @@ pub struct HeadingFusion {
     ageing: Option<AgeingCurve>,
     last_trained_t_s: Option<f64>,
     extra_variance_rad2: f64,
-    /// Whether the last sample came from a model that had learned enough
-    /// to be judged by its own variance.
+    /// Whether a sample has come from a model that had learned enough to be
+    /// judged by its own variance, since the start or the last reset.
     #[serde(default)]
     learned: bool,
 }
@@ -136,11 +136,13 @@ impl HeadingFusion {
             return;
         }
         // A fit that has seen little may claim a fraction of a degree and
-        // would outweigh the learned model's samples for minutes.
+        // would outweigh the learned model's samples for minutes. Once is
+        // enough: a learned model that misses a rule for a while (its
+        // innovations in a hard turn) has not forgotten what it knew.
         if learned && !self.learned {
             self.offset_rad = None;
+            self.learned = true;
         }
-        self.learned = learned;
         match self.offset_rad {
             Some(prev) if self.tau_s > 0.0 && t_s > self.last_t_s => {
                 let dt = t_s - self.last_t_s;
@@ -196,6 +198,7 @@ impl HeadingFusion {
     }
 
     pub fn reset(&mut self) {
+        self.learned = false;
         self.offset_rad = None;
         self.rate_rad_s = 0.0;
         self.last_t_s = f64::NEG_INFINITY;
