@@ -24,10 +24,9 @@ use crate::estimator::readiness::Standing;
 /// the first sample of a model that has learned (readiness's rules that do
 /// not depend on the input): before, its variance measures nothing yet, and
 /// its convergence is not drift. The output `ψ_att + o` (ψ_att: the
-/// propagated yaw, see
-/// [`crate::estimator::propagation`]) is continuous between magnetometer samples,
-/// averages their noise and heading-dependent residuals over τ, and
-/// follows a constant drift without lag.
+/// propagated yaw, see [`crate::estimator::propagation`]) is continuous
+/// between magnetometer samples, averages their noise and heading-dependent
+/// residuals over τ, and follows a constant drift without lag.
 ///
 /// Variance: the model's own per-sample variance, scaled by how much the
 /// fusion lowers the error. While training, the offset is the fused output's
@@ -115,7 +114,8 @@ impl HeadingFusion {
 
     /// `trained`: `attitude_yaw_rad` is the GPS-aided reference the model
     /// just trained on. `standing`: errors are scored where the model is
-    /// ready at this input.
+    /// ready at this input, and the average starts again the first time it
+    /// has learned.
     /// `extra_variance_rad2`: a systematic part (a field anomaly) that the
     /// fusion cannot average away.
     pub fn update(
