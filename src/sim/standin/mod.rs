@@ -256,15 +256,38 @@ async fn run_against(
 }
 
 /// The ground station's port of the stand-in.
+/// The ground station's link. Like an ArduPilot telemetry port with its own
+/// stream rates (`SRn_*`), it gets each stream at most [`GCS_STREAM_HZ`] of
+/// wall time however fast the log plays; the answers to the ground station
+/// (parameters, texts, acks) go as they come.
 pub(crate) struct GcsPort {
     socket: UdpSocket,
     to: SocketAddr,
+    last_sent: std::sync::Mutex<std::collections::HashMap<u32, Instant>>,
 }
 
+/// The most, per message id and second of wall time, the ground station
+/// gets of a stream.
+pub const GCS_STREAM_HZ: f64 = 10.0;
+
+/// PARAM_VALUE, COMMAND_ACK, STATUSTEXT: what answers the ground station.
+const GCS_ANSWERS: [u32; 3] = [22, 77, 253];
+
 impl GcsPort {
-    pub(super) async fn send(&self, bytes: &[u8]) {
+    /// Whether it went (a stream above its rate does not).
+    pub(super) async fn send(&self, msg_id: u32, bytes: &[u8]) -> bool {
+        if !GCS_ANSWERS.contains(&msg_id) {
+            let now = Instant::now();
+            let mut last = self.last_sent.lock().unwrap_or_else(|e| e.into_inner());
+            let gap = Duration::from_secs_f64(1.0 / GCS_STREAM_HZ);
+            if last.get(&msg_id).is_some_and(|t| now < *t + gap) {
+                return false;
+            }
+            last.insert(msg_id, now);
+        }
         // A ground station that is not listening loses packets, not the run.
         let _ = self.socket.send_to(bytes, self.to).await;
+        true
     }
 }
 
@@ -350,6 +373,7 @@ impl Standin {
                 Some(GcsPort {
                     socket: UdpSocket::bind(any).await?,
                     to,
+                    last_sent: Default::default(),
                 })
             }
             None => None,
@@ -403,7 +427,7 @@ impl Standin {
                 let wire = st.wire(&frame);
                 self.socket.send_to(&wire, peer).await?;
                 if let Some(g) = gcs {
-                    g.send(&wire).await;
+                    let _ = g.send(frame.msg_id(), &wire).await;
                 }
                 st.spoof(&frame, peer).await?;
                 if opts.garbage_every.is_some_and(|n| n > 0 && i % n == 0) {
@@ -440,5 +464,30 @@ impl Standin {
         st.report.wall_s = start.elapsed().as_secs_f64();
         st.finish();
         Ok(st.report)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn the_ground_station_gets_streams_at_its_rate_and_every_answer() {
+        let listener = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let g = GcsPort {
+            socket: UdpSocket::bind("127.0.0.1:0").await.unwrap(),
+            to: listener.local_addr().unwrap(),
+            last_sent: Default::default(),
+        };
+        let mut went = (0, 0);
+        for _ in 0..20 {
+            // ATTITUDE, as a log played fast sends it.
+            went.0 += usize::from(g.send(30, b"attitude").await);
+            // PARAM_VALUE, as a list answers.
+            went.1 += usize::from(g.send(22, b"param").await);
+        }
+        assert_eq!(went, (1, 20));
+        tokio::time::sleep(Duration::from_secs_f64(1.0 / GCS_STREAM_HZ)).await;
+        assert!(g.send(30, b"attitude").await);
     }
 }

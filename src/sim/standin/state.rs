@@ -225,8 +225,7 @@ impl State {
                 None | Some(0) => true,
                 Some(s) => Some(s) == self.gcs_system,
             };
-            if to_gcs {
-                g.send(frame.as_bytes()).await;
+            if to_gcs && g.send(frame.msg_id(), frame.as_bytes()).await {
                 self.report.routed_to_gcs += 1;
             }
         }
