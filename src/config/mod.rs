@@ -151,6 +151,11 @@ pub struct OutputConfig {
     /// magnetometer headings with the autopilot's short-term yaw change; 0
     /// carries the latest sample forward alone.
     pub fusion_tau_s: f64,
+    /// The hard iron's assumed stability, for the σ sent once training has
+    /// stopped: each axis a Gauss–Markov process of this σ (mG) and time
+    /// constant (s). 0 mG assumes none.
+    pub iron_drift_mg: f64,
+    pub iron_drift_tau_s: f64,
     /// Switch ArduPilot's EKF3 source set on outages (MAV_CMD_SET_EKF_SOURCE_SET).
     /// Off by default: it changes how the autopilot navigates, so the user opts in.
     pub switch_source_set: bool,
@@ -170,6 +175,8 @@ impl Default for OutputConfig {
             notices: true,
             component_id: 197,
             fusion_tau_s: 15.0,
+            iron_drift_mg: 2.0,
+            iron_drift_tau_s: 300.0,
             switch_source_set: false,
             source_set_outage: 2,
             source_set_gps: 1,
@@ -334,6 +341,8 @@ impl Config {
         check_range("output.rate_hz", o.rate_hz, 1.0, 50.0)?;
         check_range("output.component_id", o.component_id as f64, 1.0, 255.0)?;
         check_range("output.fusion_tau_s", o.fusion_tau_s, 0.0, 60.0)?;
+        check_range("output.iron_drift_mg", o.iron_drift_mg, 0.0, 100.0)?;
+        check_range("output.iron_drift_tau_s", o.iron_drift_tau_s, 1.0, 86_400.0)?;
         check_range("output.source_set_outage", o.source_set_outage, 1, 3)?;
         check_range("output.source_set_gps", o.source_set_gps, 1, 3)?;
         let l = &self.link;

@@ -21,13 +21,16 @@
 //! reference's slow errors leg by leg differs from its copies soon and then
 //! not much more; one whose hard iron drifts, more and more.
 //!
-//! The live model smooths over its memory, so a slow drift moves it little
-//! in the first minute or two while it moves the truth as much as ever: the
-//! difference undercounts a walk at ages short against that memory. So the
-//! two oldest copies (one to three periods old, past the reference's slow
-//! error) are also scored against the reference on the same samples, and
-//! the growth of `e_older² − e_younger²` per second of age, a walk's rate,
-//! is the least the curve adds at any age.
+//! The growth between the two oldest copies' points, per second of age, is
+//! a walk's rate: the least the curve adds at any age. It is measured
+//! between copies, not against the reference: the reference's own slow
+//! error decorrelates from the copies as they age too, and would read as a
+//! walk that an outage, with no reference in it, does not have.
+//!
+//! The live model smooths over its memory, so a drift slow against that
+//! memory (hard iron warming over minutes) moves it, and so the curve,
+//! little: what the curve cannot see, the heading fusion's hard-iron
+//! stability prior covers ([`crate::estimator::fusion`]).
 //!
 //! A model still converging makes its copies differ from the live model
 //! without anything having drifted. Training starts where readiness has
@@ -57,8 +60,8 @@ pub struct AgeingCurve {
     /// `len` of them measured.
     points: [(f64, f64); COPIES],
     len: usize,
-    /// The growth between the two oldest copies against the reference,
-    /// rad²/s: a walk's, at least, at every age.
+    /// The growth between the two oldest points, rad²/s: a walk's, at
+    /// least, at every age.
     walk_rad2_s: f64,
 }
 
@@ -127,8 +130,6 @@ pub struct Ageing {
     copies: VecDeque<Copy>,
     last_t_s: Option<f64>,
     bins: [AgeBin; COPIES],
-    walk_weight: WindowWeight,
-    walk_rad2_s: f64,
 }
 
 impl std::fmt::Debug for Ageing {
@@ -146,14 +147,7 @@ impl std::fmt::Debug for Ageing {
 impl Ageing {
     /// A training sample `x` at `t_s`, the live `model` before this
     /// sample's update; `average_s`: the heading fusion's time constant.
-    pub fn on_trained(
-        &mut self,
-        t_s: f64,
-        x: &CompInput,
-        reference_rad: f64,
-        model: &dyn Compensator,
-        average_s: f64,
-    ) {
+    pub fn on_trained(&mut self, t_s: f64, x: &CompInput, model: &dyn Compensator, average_s: f64) {
         if !t_s.is_finite() {
             return;
         }
@@ -207,28 +201,6 @@ impl Ageing {
             bin.age_s += w * (age - bin.age_s);
             bin.square_rad2 += w * (c.mean_diff_rad * c.mean_diff_rad - bin.square_rad2);
         }
-        self.score_the_oldest(t_s, reference_rad);
-    }
-
-    /// The two oldest copies against the reference on the same sample: what
-    /// one more period without training costs once the reference's slow
-    /// error no longer follows either (the sample's noise and the
-    /// reference's error cancel in the difference of squares).
-    fn score_the_oldest(&mut self, t_s: f64, reference_rad: f64) {
-        if self.copies.len() < COPIES {
-            return;
-        }
-        let (older, younger) = (&self.copies[COPIES - 1], &self.copies[COPIES - 2]);
-        let (e_o, e_y) = (
-            angle::diff(older.heading_rad, reference_rad),
-            angle::diff(younger.heading_rad, reference_rad),
-        );
-        let g = (e_o * e_o - e_y * e_y) / (younger.frozen_s - older.frozen_s);
-        if !g.is_finite() {
-            return;
-        }
-        let w = self.walk_weight.next(t_s);
-        self.walk_rad2_s += w * (g - self.walk_rad2_s);
     }
 
     /// What the measurement says so far; `None` before anything was measured.
@@ -242,8 +214,17 @@ impl Ageing {
             curve.points[curve.len] = (bin.age_s, bin.square_rad2.max(0.0));
             curve.len += 1;
         }
-        curve.walk_rad2_s = self.walk_rad2_s.max(0.0);
-        (curve.len > 0 || self.walk_weight.samples > 0).then_some(curve)
+        if curve.len >= 2 {
+            let (a0, v0) = curve.points[curve.len - 2];
+            let (a1, v1) = curve.points[curve.len - 1];
+            let slope = (v1 - v0) / (a1 - a0);
+            curve.walk_rad2_s = if slope.is_finite() {
+                slope.max(0.0)
+            } else {
+                0.0
+            };
+        }
+        (curve.len > 0).then_some(curve)
     }
 }
 
@@ -310,7 +291,7 @@ mod tests {
             let x = input(t, angle::wrap_pi(k as f64 * 0.01));
             let reference =
                 angle::wrap_pi(x.raw_heading_rad + offset + 0.5f64.to_radians() * rng.normal());
-            a.on_trained(t, &x, reference, &model, 15.0);
+            a.on_trained(t, &x, &model, 15.0);
             model.train(&x, reference);
         }
         a.curve().unwrap().variance_at(120.0) / 120.0
@@ -328,7 +309,7 @@ mod tests {
             let t = k as f64 * 0.1;
             let x = input(t, angle::wrap_pi(k as f64 * 0.01));
             let reference = angle::wrap_pi(x.raw_heading_rad + truth);
-            a.on_trained(t, &x, reference, &model, 15.0);
+            a.on_trained(t, &x, &model, 15.0);
             model.train(&x, reference);
         }
         a.curve().unwrap().variance_at(120.0).sqrt().to_degrees()
@@ -356,7 +337,7 @@ mod tests {
             r = phi * r + sigma * (1.0 - phi * phi).sqrt() * rng.normal();
             let x = input(t, angle::wrap_pi(k as f64 * 0.01));
             let reference = angle::wrap_pi(x.raw_heading_rad + r);
-            a.on_trained(t, &x, reference, &model, 15.0);
+            a.on_trained(t, &x, &model, 15.0);
             model.train(&x, reference);
         }
         let c = a.curve().unwrap();
@@ -390,7 +371,7 @@ mod tests {
         assert!((c.variance_at(120.0) - 4.5).abs() < 1e-12);
         assert!((c.variance_at(300.0) - 12.0).abs() < 1e-12);
         assert_eq!(AgeingCurve::default().variance_at(100.0), 0.0);
-        // A walk measured against the reference is the least at every age.
+        // The oldest points' growth is the least at every age.
         let walked = AgeingCurve {
             walk_rad2_s: 0.1,
             ..c

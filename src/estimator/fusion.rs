@@ -29,13 +29,29 @@ use crate::estimator::readiness::Standing;
 /// residuals over τ, and follows a constant drift without lag.
 ///
 /// Variance: the model's own per-sample variance, scaled by how much the
-/// fusion lowers the error. While training, the offset is the fused output's
-/// error against the reference and `z` the per-sample one; their mean
-/// squares over the last `VARIANCE_WINDOW_S` give the ratio (scored once the
-/// model is ready). Since the last training sample the variance grows as
+/// fusion lowers the error. While training, the fused output's error and
+/// the per-sample one are scored, and their mean squares over the last
+/// `VARIANCE_WINDOW_S` give the ratio (scored once the model is ready).
+/// Which error: where a confident track yaw checks ATTITUDE (a rover's
+/// course), the same average made from the heading less the reference
+/// trained on, against that reference; ATTITUDE's own slow error, which
+/// the model takes in over its memory and keeps through an outage, is then
+/// counted apart: its gap from the track yaw averaged over
+/// `TRACK_GAP_TAU_S`, less the gap's white noise, as a mean square. Without
+/// a track yaw, the offset itself, the error against the carried ATTITUDE,
+/// whose slow error then stands for what the model may have learned of
+/// its reference's. Since the last training sample the variance grows as
 /// [`Ageing`] measured on frozen copies of the model, and at least by
 /// `STALE_SIGMA_RAD_PER_S` per second (iron drifts, the model does not know
 /// it).
+///
+/// Hard iron also drifts more slowly than a model that learns over minutes
+/// can see (a compass warming up): the [`IronDrift`] prior adds what such a
+/// drift does to a frozen model, the variance of a Gauss–Markov process's
+/// change over the age, in the heading at the site's horizontal field. A
+/// body-fixed error turns with the vehicle, so the fused heading keeps of
+/// it the share its τ-average of the heading's direction keeps, `|⟨e^{iψ}⟩|²`:
+/// all of it on a straight, little in steady turns.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct HeadingFusion {
     tau_s: f64,
@@ -60,6 +76,97 @@ pub struct HeadingFusion {
     /// judged by its own variance, since the start or the last reset.
     #[serde(default)]
     learned: bool,
+    #[serde(default)]
+    iron: IronDrift,
+    /// The horizontal field the heading is taken from, mG.
+    #[serde(default)]
+    horizontal_mg: f64,
+    /// ⟨(cos ψ, sin ψ)⟩ of the fused headings, averaged as the offset is.
+    #[serde(default)]
+    heading_mean: [f64; 2],
+    /// The offset as the same average makes it from the heading less the
+    /// training reference, not less the carried yaw.
+    #[serde(default)]
+    judged_offset_rad: Option<f64>,
+    #[serde(default)]
+    track_gap: TrackGap,
+}
+
+/// A training sample the fusion is told of: the model trained on
+/// `reference_rad` (ATTITUDE with the compass-free yaws, see
+/// [`crate::estimator::reference`]); `track_gap_rad`, ATTITUDE less a
+/// confident track yaw, where there was one.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Trained {
+    pub reference_rad: f64,
+    pub track_gap_rad: Option<f64>,
+}
+
+/// ATTITUDE's slow disagreement with the track yaw: the gap averaged over
+/// `TRACK_GAP_TAU_S`, less its white noise (measured from successive
+/// differences), in a mean square over `VARIANCE_WINDOW_S`.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize, serde::Deserialize)]
+struct TrackGap {
+    mean_rad: Option<f64>,
+    last_rad: f64,
+    white_rad2: f64,
+    ms_rad2: f64,
+    scored: u32,
+}
+
+impl TrackGap {
+    fn add(&mut self, gap_rad: f64, dt_s: f64) {
+        let a = 1.0 - (-dt_s / TRACK_GAP_TAU_S).exp();
+        match self.mean_rad {
+            Some(m) => {
+                let d = angle::diff(gap_rad, self.last_rad);
+                let b = 1.0 - (-dt_s / TRACK_NOISE_MEMORY_S).exp();
+                self.white_rad2 += b * (0.5 * d * d - self.white_rad2);
+                self.mean_rad = Some(m + a * angle::diff(gap_rad, m));
+            }
+            None => self.mean_rad = Some(gap_rad),
+        }
+        self.last_rad = gap_rad;
+        let Some(m) = self.mean_rad else { return };
+        // An exponential average of white noise keeps `a / (2 − a)` of its variance.
+        let noise = self.white_rad2 * a / (2.0 - a);
+        self.scored = self.scored.saturating_add(1);
+        let w = (1.0 / f64::from(self.scored)).max(1.0 - (-dt_s / VARIANCE_WINDOW_S).exp());
+        self.ms_rad2 += w * (m * m - noise - self.ms_rad2);
+    }
+
+    fn variance_rad2(&self) -> f64 {
+        if self.ms_rad2.is_finite() {
+            self.ms_rad2.max(0.0)
+        } else {
+            0.0
+        }
+    }
+}
+
+/// Memory of ATTITUDE's slow disagreement with the track yaw, seconds: the
+/// part slower than this is what a model learning over minutes takes in.
+const TRACK_GAP_TAU_S: f64 = 60.0;
+/// Memory of the track gap's white noise, seconds.
+const TRACK_NOISE_MEMORY_S: f64 = 30.0;
+
+/// How stable the hard iron is assumed to be: each axis a Gauss–Markov
+/// process of `sigma_mg` and time constant `tau_s`; a `sigma_mg` of 0
+/// assumes none.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct IronDrift {
+    pub sigma_mg: f64,
+    pub tau_s: f64,
+}
+
+impl IronDrift {
+    /// The variance of one axis's change over `age_s`, mG².
+    fn change_variance_mg2(&self, age_s: f64) -> f64 {
+        if !(self.sigma_mg > 0.0 && self.tau_s > 0.0 && age_s > 0.0) {
+            return 0.0;
+        }
+        2.0 * self.sigma_mg * self.sigma_mg * (1.0 - (-age_s / self.tau_s).exp())
+    }
 }
 
 /// Memory of the fused/per-sample variance ratio, seconds.
@@ -88,7 +195,36 @@ impl HeadingFusion {
             last_trained_t_s: None,
             extra_variance_rad2: 0.0,
             learned: false,
+            iron: IronDrift::default(),
+            horizontal_mg: 0.0,
+            heading_mean: [0.0; 2],
+            judged_offset_rad: None,
+            track_gap: TrackGap::default(),
         }
+    }
+
+    /// The hard iron's assumed stability (a setting).
+    pub fn set_iron_drift(&mut self, iron: IronDrift) {
+        self.iron = iron;
+    }
+
+    /// The horizontal field at the site, mG, for the iron prior: the
+    /// World Magnetic Model's, or the levelled measured field's without it.
+    pub fn set_horizontal_field_mg(&mut self, horizontal_mg: f64) {
+        if horizontal_mg.is_finite() && horizontal_mg > 0.0 {
+            self.horizontal_mg = horizontal_mg;
+        }
+    }
+
+    /// What a hard-iron drift adds to the fused heading `age_s` after the
+    /// last training sample, rad².
+    fn iron_variance_rad2(&self, age_s: f64) -> f64 {
+        if self.horizontal_mg <= 0.0 {
+            return 0.0;
+        }
+        let [c, s] = self.heading_mean;
+        let share = (c * c + s * s).clamp(0.0, 1.0);
+        self.iron.change_variance_mg2(age_s) / (self.horizontal_mg * self.horizontal_mg) * share
     }
 
     /// A new time constant (a setting changed while running); what was
@@ -123,14 +259,18 @@ impl HeadingFusion {
         t_s: f64,
         est: &Estimate,
         attitude_yaw_rad: f64,
-        trained: bool,
+        trained: Option<Trained>,
         standing: Standing,
         extra_variance_rad2: f64,
     ) {
         let learned = standing != Standing::Learning;
+        let zj = trained
+            .map(|t| angle::diff(est.heading_rad, t.reference_rad))
+            .filter(|z| z.is_finite());
+        let trained = trained.filter(|_| zj.is_some());
         // Errors are scored once the model is ready: before, they are those
         // of a model still learning, and would hold the means up for minutes.
-        let scored = trained && standing == Standing::Ready;
+        let scored = trained.filter(|_| standing == Standing::Ready);
         let z = angle::diff(est.heading_rad, attitude_yaw_rad);
         if !z.is_finite() {
             return;
@@ -160,6 +300,15 @@ impl HeadingFusion {
                 let a = alpha.min(alpha_tau);
                 let beta = 0.1 * a * a / (2.0 - a);
                 self.offset_rad = Some(angle::wrap_pi(predicted + alpha * nu));
+                if let Some(zj) = zj {
+                    self.judged_offset_rad = Some(match self.judged_offset_rad {
+                        Some(j) => j + alpha * angle::diff(zj, j),
+                        None => zj,
+                    });
+                }
+                let (sin, cos) = est.heading_rad.sin_cos();
+                self.heading_mean[0] += alpha * (cos - self.heading_mean[0]);
+                self.heading_mean[1] += alpha * (sin - self.heading_mean[1]);
                 self.rate_rad_s =
                     (self.rate_rad_s + beta * nu / dt).clamp(-MAX_DRIFT_RAD_S, MAX_DRIFT_RAD_S);
             }
@@ -167,13 +316,28 @@ impl HeadingFusion {
             _ => {
                 self.offset_rad = Some(z);
                 self.rate_rad_s = 0.0;
+                let (sin, cos) = est.heading_rad.sin_cos();
+                self.heading_mean = [cos, sin];
+                self.judged_offset_rad = zj;
                 self.weight_sum =
                     1.0 / (est.variance_rad2 + extra_variance_rad2.max(0.0)).max(1e-12);
             }
         }
-        if scored {
-            if let Some(o) = self.offset_rad {
-                let dt = self.last_trained_t_s.map_or(0.0, |p| (t_s - p).max(0.0));
+        if let Some(t) = scored {
+            let dt = self.last_trained_t_s.map_or(0.0, |p| (t_s - p).max(0.0));
+            if let Some(gap) = t.track_gap_rad.filter(|g| g.is_finite()) {
+                self.track_gap.add(gap, dt);
+            }
+            // With a track yaw to check ATTITUDE by, the fused error is the
+            // output's against the reference trained on, and ATTITUDE's own
+            // slow error is counted apart (the track gap); without one,
+            // against the carried yaw, whose slow error then stands for
+            // what the model may have learned of its reference's.
+            let errors = match (t.track_gap_rad, self.judged_offset_rad, zj) {
+                (Some(_), Some(j), Some(zj)) => Some((j, zj)),
+                _ => self.offset_rad.map(|o| (o, z)),
+            };
+            if let Some((o, z)) = errors {
                 // A mean over the first samples, then one over the window.
                 self.scored = self.scored.saturating_add(1);
                 let w = (1.0 / f64::from(self.scored)).max(1.0 - (-dt / VARIANCE_WINDOW_S).exp());
@@ -181,7 +345,7 @@ impl HeadingFusion {
                 self.sample_ms_rad2 += w * (z * z - self.sample_ms_rad2);
             }
         }
-        if trained {
+        if trained.is_some() {
             self.last_trained_t_s = Some(t_s);
         }
         // What an anomaly put into the offset leaves it with τ.
@@ -200,6 +364,7 @@ impl HeadingFusion {
     pub fn reset(&mut self) {
         self.learned = false;
         self.offset_rad = None;
+        self.judged_offset_rad = None;
         self.rate_rad_s = 0.0;
         self.last_t_s = f64::NEG_INFINITY;
     }
@@ -216,10 +381,15 @@ impl HeadingFusion {
             (STALE_SIGMA_RAD_PER_S * a)
                 .powi(2)
                 .max(self.ageing.map_or(0.0, |c| c.variance_at(a)))
+                + self.iron_variance_rad2(a)
         });
         Some((
             angle::wrap_pi(attitude_yaw_rad + o + self.rate_rad_s * age),
-            self.variance_rad2 * self.variance_ratio() + self.extra_variance_rad2 + drift + stale,
+            self.variance_rad2 * self.variance_ratio()
+                + self.track_gap.variance_rad2()
+                + self.extra_variance_rad2
+                + drift
+                + stale,
         ))
     }
 }
@@ -245,7 +415,7 @@ mod tests {
                     heading_rad: angle::wrap_pi(truth + 0.5f64.to_radians() * rng.normal()),
                     variance_rad2: 0.5f64.to_radians().powi(2),
                 };
-                f.update(t, &est, att, false, Standing::Ready, 0.0);
+                f.update(t, &est, att, None, Standing::Ready, 0.0);
             }
             let (yaw, var) = f.heading(t, att).unwrap();
             assert!(var > 0.0 && var.is_finite());
@@ -279,6 +449,85 @@ mod tests {
         assert!(step0 > step, "tau 0: {step0}° vs {step}°");
     }
 
+    fn on(reference_rad: f64, track_gap_rad: Option<f64>) -> Option<Trained> {
+        Some(Trained {
+            reference_rad,
+            track_gap_rad,
+        })
+    }
+
+    /// Five minutes of training at 10 Hz on a model right within 0.5° of
+    /// white noise, heading `yaw(t)`, with a 2 mG / 300 s iron prior at a
+    /// horizontal field of 200 mG: what a minute without training adds to
+    /// the variance, rad².
+    fn iron_cost(yaw: impl Fn(f64) -> f64) -> f64 {
+        let mut f = HeadingFusion::new(15.0);
+        f.set_iron_drift(IronDrift {
+            sigma_mg: 2.0,
+            tau_s: 300.0,
+        });
+        f.set_horizontal_field_mg(200.0);
+        let mut rng = crate::estimator::rng::SplitMix64::new(8);
+        for k in 0..3000 {
+            let t = k as f64 * 0.1;
+            let truth = angle::wrap_pi(yaw(t));
+            let est = Estimate {
+                heading_rad: angle::wrap_pi(truth + 0.5f64.to_radians() * rng.normal()),
+                variance_rad2: 0.5f64.to_radians().powi(2),
+            };
+            f.update(t, &est, truth, on(truth, None), Standing::Ready, 0.0);
+        }
+        let (_, trained) = f.heading(300.0, 0.0).unwrap();
+        let mut without = f.clone();
+        without.set_iron_drift(IronDrift::default());
+        let (_, v) = f.heading(360.0, 0.0).unwrap();
+        let (_, v0) = without.heading(360.0, 0.0).unwrap();
+        assert!(v >= v0 && v0 >= trained);
+        v - v0
+    }
+
+    #[test]
+    fn a_hard_iron_drift_costs_a_frozen_model_on_a_straight_and_little_in_steady_turns() {
+        // 2 σ² (1 − e^(−60/300)) / H²: 0.41° on one heading.
+        let full = 2.0 * 4.0 * (1.0 - (-0.2f64).exp()) / (200.0f64 * 200.0);
+        let straight = iron_cost(|_| 0.7);
+        assert!((straight / full - 1.0).abs() < 0.02, "{straight} vs {full}");
+        // Turning at 10°/s, the 15 s average keeps 1/(1 + (ωτ)²) ≈ 13 % of a
+        // body-fixed error's variance.
+        let turning = iron_cost(|t| (10.0 * t).to_radians());
+        assert!(turning < 0.15 * full, "{turning} vs {full}");
+    }
+
+    /// A model right within 0.5° of white noise, trained on a reference
+    /// it matches; ATTITUDE, the carried yaw, off by `attitude_err(t)`, and a
+    /// track yaw that shows it with `track_noise` of white noise. The σ
+    /// at the end of five minutes, degrees.
+    fn sigma_with_a_track(attitude_err: impl Fn(f64) -> f64, track_noise_deg: f64) -> f64 {
+        let mut f = HeadingFusion::new(15.0);
+        let mut rng = crate::estimator::rng::SplitMix64::new(9);
+        for k in 0..3000 {
+            let t = k as f64 * 0.1;
+            let est = Estimate {
+                heading_rad: 1.0 + 0.5f64.to_radians() * rng.normal(),
+                variance_rad2: 0.5f64.to_radians().powi(2),
+            };
+            let e = attitude_err(t);
+            let gap = e + track_noise_deg.to_radians() * rng.normal();
+            f.update(t, &est, 1.0 + e, on(1.0, Some(gap)), Standing::Ready, 0.0);
+        }
+        f.heading(300.0, 1.0).unwrap().1.sqrt().to_degrees()
+    }
+
+    #[test]
+    fn attitudes_slow_error_shown_by_the_track_is_counted_apart_and_its_noise_is_not() {
+        // ATTITUDE 0.8° off for minutes, as the track shows.
+        let slow = sigma_with_a_track(|_| 0.8f64.to_radians(), 0.0);
+        assert!(slow > 0.75 && slow < 0.95, "{slow}°");
+        // ATTITUDE right, the track noisy by 2°: nothing of that noise stays.
+        let noisy = sigma_with_a_track(|_| 0.0, 2.0);
+        assert!(noisy < 0.25, "{noisy}°");
+    }
+
     #[test]
     fn fused_variance_shrinks_by_what_training_showed_and_grows_when_stale() {
         let mut f = HeadingFusion::new(5.0);
@@ -290,7 +539,7 @@ mod tests {
                 heading_rad: 1.0 + 1f64.to_radians() * rng.normal(),
                 variance_rad2: var,
             };
-            f.update(t, &est, 1.0, true, Standing::Ready, 0.0);
+            f.update(t, &est, 1.0, on(1.0, None), Standing::Ready, 0.0);
         }
         // White noise of 1° averaged over 5 s of 10 Hz samples: about a tenth.
         let (_, v) = f.heading(300.0, 1.0).unwrap();
@@ -328,7 +577,14 @@ mod tests {
             } else {
                 Standing::Learning
             };
-            f.update(t, &est, 1.0, learned, standing, 0.0);
+            f.update(
+                t,
+                &est,
+                1.0,
+                on(1.0, None).filter(|_| learned),
+                standing,
+                0.0,
+            );
             last = angle::diff(f.heading(t, 1.0).unwrap().0, 1.0);
         }
         last.abs().to_degrees()

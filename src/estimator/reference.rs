@@ -96,6 +96,9 @@ pub struct Reference {
     pub attitude_variance_rad2: f64,
     pub gsf_used: bool,
     pub course_used: bool,
+    /// ATTITUDE less the rover's track yaw, where that is confident: an
+    /// error of the reference that owes nothing to the model.
+    pub track_gap_rad: Option<f64>,
 }
 
 impl Reference {
@@ -158,6 +161,10 @@ impl TrainingReference {
             Vec::new()
         };
         self.learn(attitude_yaw_rad, &others);
+        let track_gap_rad = others
+            .iter()
+            .find(|o| !o.2 && o.1 <= CONFIDENT_SIGMA_RAD.powi(2))
+            .map(|o| angle::diff(attitude_yaw_rad, o.0));
         let att_var = self.attitude_variance_rad2(attitude_yaw_rad);
         let mut weight = 1.0 / att_var;
         let mut shift = 0.0;
@@ -183,6 +190,7 @@ impl TrainingReference {
             attitude_variance_rad2: att_var,
             gsf_used,
             course_used,
+            track_gap_rad,
         }
     }
 

@@ -5,11 +5,13 @@
 //! The band aimed at is 60–80 % of sent headings within 1σ and ≥ 93 % within
 //! 2σ. Every scenario is asserted at the 2σ target, the two rover courses
 //! included. At 1σ the copter survey, the car loop and the figure-8 are
-//! asserted in the band; the plane orbit (98 % on these seeds) and the rover
-//! courses (98 % and 93 %) are more cautious than that, and their bounds
-//! guard the measured level, not the target. There the model's share,
+//! asserted in the band; the plane orbit (95 % on these seeds) and the rover
+//! courses (96 % and 98 %) are more cautious than that, and their bounds
+//! guard the measured level, not the target. The plane's model share,
 //! measured against the autopilot's yaw, holds the reference's own slow
-//! error, which the outage's error against the truth does not.
+//! error, which the outage's error against the truth does not; the rovers'
+//! count ATTITUDE's slow gap from their course, more than their models
+//! took in of it.
 //!
 //! Two cases unlike the simulator's defaults are held to the 2σ target too:
 //! an EKF3-like reference with ArduPilot's compass timing, and more iron.
@@ -152,7 +154,7 @@ fn assert_2_sigma_everywhere(
 /// error as far as manoeuvring leaves it in the reference, roll and pitch
 /// drifting without GPS) and ArduPilot's compass timing (a fresh field at
 /// 10 Hz, 100 ms older than RAW_IMU's time). The 2σ target holds on every
-/// scenario (95–100 % on these seeds); within 1σ it is cautious (88–97 %).
+/// scenario (97–100 % on these seeds); within 1σ it is cautious (89–93 %).
 #[test]
 fn with_an_ekf3_reference_and_ardupilots_compass_timing_the_2_sigma_target_holds() {
     let base = SimOptions {
@@ -166,9 +168,9 @@ fn with_an_ekf3_reference_and_ardupilots_compass_timing_the_2_sigma_target_holds
 
 /// Unlike the defaults: hard iron of (150, −100, 80) mG and soft iron of
 /// up to 12 % on top of the simulator's own (15–80 mG horizontally, up to
-/// 6 %). The 2σ target holds on every scenario (95–100 % on these seeds);
-/// within 1σ the copter and the car stay in the band (67 %, 64 %), the
-/// figure-8 and the plane are as cautious as without it (80 %, 99 %).
+/// 6 %). The 2σ target holds on every scenario (98–100 % on these seeds);
+/// within 1σ the copter, the car and the figure-8 stay in the band (71 %,
+/// 73 %, 80 %), the plane is as cautious as without it (95 %).
 #[test]
 fn with_more_iron_the_2_sigma_target_holds() {
     let iron: Iron = (

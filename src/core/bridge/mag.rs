@@ -7,10 +7,12 @@ use crate::estimator::angle;
 use crate::estimator::anomaly::{self, Verdict};
 use crate::estimator::compensator::field::Calibration;
 use crate::estimator::compensator::{CompInput, Estimate};
+use crate::estimator::fusion::Trained;
 use crate::estimator::gps::GpsState;
 use crate::estimator::heading::{self, field_is_plausible, EarthField};
 use crate::estimator::inertial::Inertial;
 use crate::estimator::mag_timing;
+use crate::estimator::reference::Reference;
 
 use super::{Bridge, Event, MagEvent, Observer, Refusal};
 
@@ -261,21 +263,24 @@ impl Bridge {
             None
         };
         let trained = reference.is_some();
-        let mut outcome_accepted = false;
-        if let Some(reference) = reference {
+        let mut accepted = None;
+        if let Some(r) = reference {
+            let reference = r.yaw_rad;
             if self.readiness.settled() {
                 self.ageing.on_trained(
                     p.t_s,
                     &x,
-                    reference,
                     self.model.as_ref(),
                     self.cfg.output.fusion_tau_s,
                 );
                 self.fusion.set_ageing(self.ageing.curve());
             }
             let outcome = self.model.train(&x, reference);
-            outcome_accepted = outcome.accepted;
             if outcome.accepted {
+                accepted = Some(Trained {
+                    reference_rad: reference,
+                    track_gap_rad: r.track_gap_rad,
+                });
                 self.counters.training_samples += 1;
                 self.readiness.record(reference, outcome.innovation_rad);
             } else {
@@ -303,11 +308,19 @@ impl Bridge {
             let base = self
                 .base
                 .yaw(p.t_s, att.yaw_rad, |a, t| inertial.carry(a, t));
+            let horizontal_mg = earth_ned.map_or_else(
+                || {
+                    let [n, e, _] = heading::level_field(p.field, roll, pitch);
+                    n.hypot(e)
+                },
+                |[n, e, _]| n.hypot(e),
+            );
+            self.fusion.set_horizontal_field_mg(horizontal_mg);
             self.fusion.update(
                 p.t_s,
                 &compensated,
                 base,
-                trained && outcome_accepted,
+                accepted,
                 self.readiness.standing(),
                 anomaly_variance_rad2,
             );
@@ -358,7 +371,7 @@ impl Bridge {
         yaw_rad: f64,
         predicted: &Estimate,
         obs: &mut dyn Observer,
-    ) -> Option<f64> {
+    ) -> Option<Reference> {
         if self.positions.suspect(t_s) {
             self.counters.training_skipped_gps_jump += 1;
             obs.event(&Event::Refused {
@@ -413,6 +426,6 @@ impl Bridge {
             return None;
         }
         self.inertial.learn_gyro(t_s, r.yaw_rad, r.variance_rad2);
-        Some(r.yaw_rad)
+        Some(r)
     }
 }

@@ -33,7 +33,7 @@ use crate::estimator::align::AttitudeHistory;
 use crate::estimator::anomaly::AnomalyDetector;
 use crate::estimator::base_choice::BaseChoice;
 use crate::estimator::compensator::{self, Compensator};
-use crate::estimator::fusion::HeadingFusion;
+use crate::estimator::fusion::{HeadingFusion, IronDrift};
 use crate::estimator::gps::{GpsHealth, GpsState};
 use crate::estimator::heading::EarthField;
 use crate::estimator::inertial::Inertial;
@@ -48,6 +48,14 @@ use crate::estimator::wavelet::WaveletDenoiser;
 const COMPASS_PARAM_PREFIX: &str = "COMPASS_";
 /// ArduPilot has about 70 `COMPASS_*` parameters; a flood of names is not kept.
 const MAX_COMPASS_PARAMS: usize = 128;
+
+/// The hard iron's assumed stability, from the `[output]` settings.
+fn iron_drift(cfg: &Config) -> IronDrift {
+    IronDrift {
+        sigma_mg: cfg.output.iron_drift_mg,
+        tau_s: cfg.output.iron_drift_tau_s,
+    }
+}
 
 /// The sans-I/O bridge.
 pub struct Bridge {
@@ -144,7 +152,11 @@ impl Bridge {
             } else {
                 None
             },
-            fusion: HeadingFusion::new(cfg.output.fusion_tau_s),
+            fusion: {
+                let mut f = HeadingFusion::new(cfg.output.fusion_tau_s);
+                f.set_iron_drift(iron_drift(cfg));
+                f
+            },
             ageing: Ageing::default(),
             anomaly: AnomalyDetector::new(&cfg.anomaly),
             anomaly_stop: false,
@@ -453,6 +465,7 @@ impl Bridge {
         self.cfg.output = cfg.output.clone();
         self.cfg.output.component_id = component_id;
         self.fusion.set_tau_s(cfg.output.fusion_tau_s);
+        self.fusion.set_iron_drift(iron_drift(cfg));
         self.base.set_tau_s(cfg.output.fusion_tau_s);
         self.cfg.readiness = cfg.readiness.clone();
         self.readiness = self.readiness.clone().reconfigured(&cfg.readiness);
