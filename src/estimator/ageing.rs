@@ -110,8 +110,15 @@ impl WindowWeight {
         let dt = self.last_t_s.map_or(0.0, |p| (t_s - p).max(0.0));
         self.last_t_s = Some(t_s);
         self.samples = self.samples.saturating_add(1);
-        (1.0 / f64::from(self.samples)).max(1.0 - (-dt / WINDOW_S).exp())
+        window_weight(self.samples, dt, WINDOW_S)
     }
+}
+
+/// The weight of the `samples`-th sample, `dt_s` after the one before, in
+/// a running mean: the plain mean over the first samples, then an
+/// exponential one over `window_s`.
+pub(crate) fn window_weight(samples: u32, dt_s: f64, window_s: f64) -> f64 {
+    (1.0 / f64::from(samples.max(1))).max(1.0 - (-dt_s / window_s).exp())
 }
 
 /// Running means of a period's age and squared difference.

@@ -3,7 +3,7 @@
 
 #[cfg(doc)]
 use crate::estimator::ageing::Ageing;
-use crate::estimator::ageing::AgeingCurve;
+use crate::estimator::ageing::{window_weight, AgeingCurve};
 use crate::estimator::angle;
 use crate::estimator::compensator::Estimate;
 use crate::estimator::readiness::Standing;
@@ -117,21 +117,21 @@ struct TrackGap {
 impl TrackGap {
     fn add(&mut self, gap_rad: f64, dt_s: f64) {
         let a = 1.0 - (-dt_s / TRACK_GAP_TAU_S).exp();
-        match self.mean_rad {
+        let m = match self.mean_rad {
             Some(m) => {
                 let d = angle::diff(gap_rad, self.last_rad);
                 let b = 1.0 - (-dt_s / TRACK_NOISE_MEMORY_S).exp();
                 self.white_rad2 += b * (0.5 * d * d - self.white_rad2);
-                self.mean_rad = Some(m + a * angle::diff(gap_rad, m));
+                m + a * angle::diff(gap_rad, m)
             }
-            None => self.mean_rad = Some(gap_rad),
-        }
+            None => gap_rad,
+        };
+        self.mean_rad = Some(m);
         self.last_rad = gap_rad;
-        let Some(m) = self.mean_rad else { return };
         // An exponential average of white noise keeps `a / (2 − a)` of its variance.
         let noise = self.white_rad2 * a / (2.0 - a);
         self.scored = self.scored.saturating_add(1);
-        let w = (1.0 / f64::from(self.scored)).max(1.0 - (-dt_s / VARIANCE_WINDOW_S).exp());
+        let w = window_weight(self.scored, dt_s, VARIANCE_WINDOW_S);
         self.ms_rad2 += w * (m * m - noise - self.ms_rad2);
     }
 
@@ -248,10 +248,11 @@ impl HeadingFusion {
         }
     }
 
-    /// `trained`: `attitude_yaw_rad` is the GPS-aided reference the model
-    /// just trained on. `standing`: errors are scored where the model is
-    /// ready at this input, and the average starts again the first time it
-    /// has learned.
+    /// `attitude_yaw_rad`: the yaw the heading is carried with (ATTITUDE's,
+    /// or the gyro's). `trained`: the model just trained on this sample,
+    /// against that reference. `standing`: errors are scored where the
+    /// model is ready at this input, and the average starts again the first
+    /// time it has learned.
     /// `extra_variance_rad2`: a systematic part (a field anomaly) that the
     /// fusion cannot average away.
     pub fn update(
@@ -340,7 +341,7 @@ impl HeadingFusion {
             if let Some((o, z)) = errors {
                 // A mean over the first samples, then one over the window.
                 self.scored = self.scored.saturating_add(1);
-                let w = (1.0 / f64::from(self.scored)).max(1.0 - (-dt / VARIANCE_WINDOW_S).exp());
+                let w = window_weight(self.scored, dt, VARIANCE_WINDOW_S);
                 self.fused_ms_rad2 += w * (o * o - self.fused_ms_rad2);
                 self.sample_ms_rad2 += w * (z * z - self.sample_ms_rad2);
             }
