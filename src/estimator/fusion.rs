@@ -34,10 +34,12 @@ use crate::estimator::readiness::Standing;
 /// `VARIANCE_WINDOW_S` give the ratio (scored once the model is ready).
 /// Which error: where a confident track yaw checks ATTITUDE (a rover's
 /// course), the same average made from the heading less the reference
-/// trained on, against that reference; ATTITUDE's own slow error, which
-/// the model takes in over its memory and keeps through an outage, is then
-/// counted apart: its gap from the track yaw averaged over
-/// `TRACK_GAP_TAU_S`, less the gap's white noise, as a mean square. Without
+/// trained on, against that reference; the reference's own slow error,
+/// which the model takes in over its memory and keeps through an outage,
+/// is then counted apart: its gap from the track yaw averaged over
+/// `TRACK_GAP_TAU_S`, less the gap's white noise, as a mean square. The
+/// track has already taken its share of the reference, so that gap is the
+/// part of ATTITUDE's error the track did not correct. Without
 /// a track yaw, the offset itself, the error against the carried ATTITUDE,
 /// whose slow error then stands for what the model may have learned of
 /// its reference's. Since the last training sample the variance grows as
@@ -52,6 +54,11 @@ use crate::estimator::readiness::Standing;
 /// body-fixed error turns with the vehicle, so the fused heading keeps of
 /// it the share its τ-average of the heading's direction keeps, `|⟨e^{iψ}⟩|²`:
 /// all of it on a straight, little in steady turns.
+///
+/// What the fusion cannot average away is added whole: a field anomaly's
+/// variance, fading with τ, and the heading error of a tilt less certain
+/// than training's (the autopilot's roll and pitch drift without GPS),
+/// much the same from one sample to the next, as its τ-averaged σ.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct HeadingFusion {
     tau_s: f64,
@@ -71,7 +78,12 @@ pub struct HeadingFusion {
     /// sample, as [`Ageing`] measured it.
     ageing: Option<AgeingCurve>,
     last_trained_t_s: Option<f64>,
+    /// An anomaly's variance in the offset, fading with τ.
     extra_variance_rad2: f64,
+    /// The tilt's heading error the offset holds, as a standard deviation:
+    /// the τ-average of the samples', the same error in successive samples.
+    #[serde(default)]
+    tilt_sigma_rad: f64,
     /// Whether a sample has come from a model that had learned enough to be
     /// judged by its own variance, since the start or the last reset.
     #[serde(default)]
@@ -94,59 +106,74 @@ pub struct HeadingFusion {
 
 /// A training sample the fusion is told of: the model trained on
 /// `reference_rad` (ATTITUDE with the compass-free yaws, see
-/// [`crate::estimator::reference`]); `track_gap_rad`, ATTITUDE less a
-/// confident track yaw, where there was one.
+/// [`crate::estimator::reference`]); `track_gap_rad`, that reference less
+/// a confident track yaw, where there was one.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Trained {
     pub reference_rad: f64,
     pub track_gap_rad: Option<f64>,
 }
 
-/// ATTITUDE's slow disagreement with the track yaw: the gap averaged over
-/// `TRACK_GAP_TAU_S`, less its white noise (measured from successive
-/// differences), in a mean square over `VARIANCE_WINDOW_S`.
+/// The reference's disagreement with the track yaw as the model learns it:
+/// per heading sector, the gap's mean over the last `TRACK_GAP_TAU_S` (a
+/// model maps heading to correction, so it takes in a reference's error
+/// that depends on the heading as well as a slow one), less the share of
+/// the gap's white noise (measured from successive differences) such a mean
+/// keeps; the mean square over the sectors, each as often as it was met.
 #[derive(Debug, Clone, Copy, Default, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 struct TrackGap {
-    mean_rad: Option<f64>,
-    last_rad: f64,
+    /// Per sector: Σw, Σw·gap and Σw², each sample's weight decaying over
+    /// `TRACK_GAP_TAU_S`.
+    sectors: [[f64; 3]; TRACK_GAP_SECTORS],
+    last_rad: Option<f64>,
     white_rad2: f64,
-    ms_rad2: f64,
-    scored: u32,
 }
 
 impl TrackGap {
-    fn add(&mut self, gap_rad: f64, dt_s: f64) {
-        let a = 1.0 - (-dt_s / TRACK_GAP_TAU_S).exp();
-        let m = match self.mean_rad {
-            Some(m) => {
-                let d = angle::diff(gap_rad, self.last_rad);
-                let b = 1.0 - (-dt_s / TRACK_NOISE_MEMORY_S).exp();
-                self.white_rad2 += b * (0.5 * d * d - self.white_rad2);
-                m + a * angle::diff(gap_rad, m)
-            }
-            None => gap_rad,
-        };
-        self.mean_rad = Some(m);
-        self.last_rad = gap_rad;
-        // An exponential average of white noise keeps `a / (2 − a)` of its variance.
-        let noise = self.white_rad2 * a / (2.0 - a);
-        self.scored = self.scored.saturating_add(1);
-        let w = window_weight(self.scored, dt_s, VARIANCE_WINDOW_S);
-        self.ms_rad2 += w * (m * m - noise - self.ms_rad2);
+    fn add(&mut self, gap_rad: f64, heading_rad: f64, dt_s: f64) {
+        if let Some(last) = self.last_rad {
+            let d = angle::diff(gap_rad, last);
+            let b = 1.0 - (-dt_s / TRACK_NOISE_MEMORY_S).exp();
+            self.white_rad2 += b * (0.5 * d * d - self.white_rad2);
+        }
+        self.last_rad = Some(gap_rad);
+        let keep = (-dt_s / TRACK_GAP_TAU_S).exp();
+        for [w, wg, ww] in &mut self.sectors {
+            *w *= keep;
+            *wg *= keep;
+            *ww *= keep * keep;
+        }
+        let [w, wg, ww] = &mut self.sectors[angle::sector(heading_rad, TRACK_GAP_SECTORS)];
+        *w += 1.0;
+        *wg += gap_rad;
+        *ww += 1.0;
     }
 
     fn variance_rad2(&self) -> f64 {
-        if self.ms_rad2.is_finite() {
-            self.ms_rad2.max(0.0)
+        let (mut total, mut ms) = (0.0, 0.0);
+        for &[w, wg, ww] in &self.sectors {
+            if w > 0.0 {
+                let mean = wg / w;
+                // A weighted mean of white noise keeps Σw²/(Σw)² of its variance.
+                ms += w * (mean * mean - self.white_rad2 * ww / (w * w));
+                total += w;
+            }
+        }
+        let v = if total > 0.0 { ms / total } else { 0.0 };
+        if v.is_finite() {
+            v.max(0.0)
         } else {
             0.0
         }
     }
 }
 
-/// Memory of ATTITUDE's slow disagreement with the track yaw, seconds: the
-/// part slower than this is what a model learning over minutes takes in.
-const TRACK_GAP_TAU_S: f64 = 60.0;
+/// Memory of the reference's disagreement with the track yaw, seconds: what
+/// a model learning over minutes takes in.
+const TRACK_GAP_TAU_S: f64 = 100.0;
+/// Heading sectors the track gap is learned in.
+const TRACK_GAP_SECTORS: usize = 12;
 /// Memory of the track gap's white noise, seconds.
 const TRACK_NOISE_MEMORY_S: f64 = 30.0;
 
@@ -167,6 +194,15 @@ impl IronDrift {
         }
         2.0 * self.sigma_mg * self.sigma_mg * (1.0 - (-age_s / self.tau_s).exp())
     }
+}
+
+/// What a sample holds on top of the model's own variance, rad²: a field
+/// anomaly's (see [`crate::estimator::anomaly`]) and the heading error of a
+/// tilt less certain than training's.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Systematic {
+    pub anomaly_variance_rad2: f64,
+    pub tilt_variance_rad2: f64,
 }
 
 /// Memory of the fused/per-sample variance ratio, seconds.
@@ -194,6 +230,7 @@ impl HeadingFusion {
             ageing: None,
             last_trained_t_s: None,
             extra_variance_rad2: 0.0,
+            tilt_sigma_rad: 0.0,
             learned: false,
             iron: IronDrift::default(),
             horizontal_mg: 0.0,
@@ -253,8 +290,8 @@ impl HeadingFusion {
     /// against that reference. `standing`: errors are scored where the
     /// model is ready at this input, and the average starts again the first
     /// time it has learned.
-    /// `extra_variance_rad2`: a systematic part (a field anomaly) that the
-    /// fusion cannot average away.
+    /// `systematic`: what the sample holds on top of the model's own
+    /// variance that the fusion cannot average away.
     pub fn update(
         &mut self,
         t_s: f64,
@@ -262,9 +299,13 @@ impl HeadingFusion {
         attitude_yaw_rad: f64,
         trained: Option<Trained>,
         standing: Standing,
-        extra_variance_rad2: f64,
+        systematic: Systematic,
     ) {
         let learned = standing != Standing::Learning;
+        let nonneg = |v: f64| if v.is_finite() { v.max(0.0) } else { 0.0 };
+        let anomaly_variance_rad2 = nonneg(systematic.anomaly_variance_rad2);
+        let tilt_variance_rad2 = nonneg(systematic.tilt_variance_rad2);
+        let extra_variance_rad2 = anomaly_variance_rad2 + tilt_variance_rad2;
         let zj = trained
             .map(|t| angle::diff(est.heading_rad, t.reference_rad))
             .filter(|z| z.is_finite());
@@ -293,7 +334,7 @@ impl HeadingFusion {
                 // with a systematic error on top (an anomaly) counts for
                 // less, and so do those of a model still learning, which
                 // the ready model's samples soon outweigh.
-                let w = 1.0 / (est.variance_rad2 + extra_variance_rad2.max(0.0)).max(1e-12);
+                let w = 1.0 / (est.variance_rad2 + extra_variance_rad2).max(1e-12);
                 let alpha_tau = 1.0 - (-dt / self.tau_s).exp();
                 self.weight_sum = self.weight_sum * (1.0 - alpha_tau) + w;
                 let alpha = (w / self.weight_sum).clamp(0.0, 1.0);
@@ -301,6 +342,11 @@ impl HeadingFusion {
                 let a = alpha.min(alpha_tau);
                 let beta = 0.1 * a * a / (2.0 - a);
                 self.offset_rad = Some(angle::wrap_pi(predicted + alpha * nu));
+                // The tilt's error is much the same from one sample to the
+                // next: the offset keeps its τ-average whatever the weights,
+                // which a tilt's understated variance would not make small.
+                self.tilt_sigma_rad +=
+                    alpha_tau * (tilt_variance_rad2.sqrt() - self.tilt_sigma_rad);
                 if let Some(zj) = zj {
                     self.judged_offset_rad = Some(match self.judged_offset_rad {
                         Some(j) => j + alpha * angle::diff(zj, j),
@@ -320,18 +366,18 @@ impl HeadingFusion {
                 let (sin, cos) = est.heading_rad.sin_cos();
                 self.heading_mean = [cos, sin];
                 self.judged_offset_rad = zj;
-                self.weight_sum =
-                    1.0 / (est.variance_rad2 + extra_variance_rad2.max(0.0)).max(1e-12);
+                self.tilt_sigma_rad = tilt_variance_rad2.sqrt();
+                self.weight_sum = 1.0 / (est.variance_rad2 + extra_variance_rad2).max(1e-12);
             }
         }
         if let Some(t) = scored {
             let dt = self.last_trained_t_s.map_or(0.0, |p| (t_s - p).max(0.0));
             if let Some(gap) = t.track_gap_rad.filter(|g| g.is_finite()) {
-                self.track_gap.add(gap, dt);
+                self.track_gap.add(gap, est.heading_rad, dt);
             }
             // With a track yaw to check ATTITUDE by, the fused error is the
-            // output's against the reference trained on, and ATTITUDE's own
-            // slow error is counted apart (the track gap); without one,
+            // output's against the reference trained on, and that
+            // reference's slow error is counted apart (the track gap); without one,
             // against the carried yaw, whose slow error then stands for
             // what the model may have learned of its reference's.
             let errors = match (t.track_gap_rad, self.judged_offset_rad, zj) {
@@ -357,7 +403,7 @@ impl HeadingFusion {
         } else {
             0.0
         };
-        self.extra_variance_rad2 = extra_variance_rad2.max(kept);
+        self.extra_variance_rad2 = anomaly_variance_rad2.max(kept);
         self.last_t_s = self.last_t_s.max(t_s);
         self.variance_rad2 = est.variance_rad2;
     }
@@ -389,6 +435,7 @@ impl HeadingFusion {
             self.variance_rad2 * self.variance_ratio()
                 + self.track_gap.variance_rad2()
                 + self.extra_variance_rad2
+                + self.tilt_sigma_rad * self.tilt_sigma_rad
                 + drift
                 + stale,
         ))
@@ -416,7 +463,7 @@ mod tests {
                     heading_rad: angle::wrap_pi(truth + 0.5f64.to_radians() * rng.normal()),
                     variance_rad2: 0.5f64.to_radians().powi(2),
                 };
-                f.update(t, &est, att, None, Standing::Ready, 0.0);
+                f.update(t, &est, att, None, Standing::Ready, Systematic::default());
             }
             let (yaw, var) = f.heading(t, att).unwrap();
             assert!(var > 0.0 && var.is_finite());
@@ -476,7 +523,14 @@ mod tests {
                 heading_rad: angle::wrap_pi(truth + 0.5f64.to_radians() * rng.normal()),
                 variance_rad2: 0.5f64.to_radians().powi(2),
             };
-            f.update(t, &est, truth, on(truth, None), Standing::Ready, 0.0);
+            f.update(
+                t,
+                &est,
+                truth,
+                on(truth, None),
+                Standing::Ready,
+                Systematic::default(),
+            );
         }
         let (_, trained) = f.heading(300.0, 0.0).unwrap();
         let mut without = f.clone();
@@ -499,32 +553,40 @@ mod tests {
         assert!(turning < 0.15 * full, "{turning} vs {full}");
     }
 
-    /// A model right within 0.5° of white noise, trained on a reference
-    /// it matches; ATTITUDE, the carried yaw, off by `attitude_err(t)`, and a
-    /// track yaw that shows it with `track_noise` of white noise. The σ
-    /// at the end of five minutes, degrees.
-    fn sigma_with_a_track(attitude_err: impl Fn(f64) -> f64, track_noise_deg: f64) -> f64 {
+    /// A reference (ATTITUDE, the carried yaw) off by `reference_err(t)`; a
+    /// model that has learned it, within 0.5° of white noise; a track yaw
+    /// that shows the reference's error with `track_noise` of white noise.
+    /// The σ at the end of five minutes, degrees.
+    fn sigma_with_a_track(reference_err: impl Fn(f64) -> f64, track_noise_deg: f64) -> f64 {
         let mut f = HeadingFusion::new(15.0);
         let mut rng = crate::estimator::rng::SplitMix64::new(9);
         for k in 0..3000 {
             let t = k as f64 * 0.1;
+            let e = reference_err(t);
             let est = Estimate {
-                heading_rad: 1.0 + 0.5f64.to_radians() * rng.normal(),
+                heading_rad: 1.0 + e + 0.5f64.to_radians() * rng.normal(),
                 variance_rad2: 0.5f64.to_radians().powi(2),
             };
-            let e = attitude_err(t);
             let gap = e + track_noise_deg.to_radians() * rng.normal();
-            f.update(t, &est, 1.0 + e, on(1.0, Some(gap)), Standing::Ready, 0.0);
+            f.update(
+                t,
+                &est,
+                1.0 + e,
+                on(1.0 + e, Some(gap)),
+                Standing::Ready,
+                Systematic::default(),
+            );
         }
         f.heading(300.0, 1.0).unwrap().1.sqrt().to_degrees()
     }
 
     #[test]
-    fn attitudes_slow_error_shown_by_the_track_is_counted_apart_and_its_noise_is_not() {
-        // ATTITUDE 0.8° off for minutes, as the track shows.
+    fn the_references_slow_error_shown_by_the_track_is_counted_and_its_noise_is_not() {
+        // The reference 0.8° off for minutes, learned by the model, as the
+        // track shows: invisible against the reference, counted by the gap.
         let slow = sigma_with_a_track(|_| 0.8f64.to_radians(), 0.0);
         assert!(slow > 0.75 && slow < 0.95, "{slow}°");
-        // ATTITUDE right, the track noisy by 2°: nothing of that noise stays.
+        // The reference right, the track noisy by 2°: nothing of that noise stays.
         let noisy = sigma_with_a_track(|_| 0.0, 2.0);
         assert!(noisy < 0.25, "{noisy}°");
     }
@@ -540,7 +602,14 @@ mod tests {
                 heading_rad: 1.0 + 1f64.to_radians() * rng.normal(),
                 variance_rad2: var,
             };
-            f.update(t, &est, 1.0, on(1.0, None), Standing::Ready, 0.0);
+            f.update(
+                t,
+                &est,
+                1.0,
+                on(1.0, None),
+                Standing::Ready,
+                Systematic::default(),
+            );
         }
         // White noise of 1° averaged over 5 s of 10 Hz samples: about a tenth.
         let (_, v) = f.heading(300.0, 1.0).unwrap();
@@ -584,7 +653,7 @@ mod tests {
                 1.0,
                 on(1.0, None).filter(|_| learned),
                 standing,
-                0.0,
+                Systematic::default(),
             );
             last = angle::diff(f.heading(t, 1.0).unwrap().0, 1.0);
         }
@@ -602,5 +671,40 @@ mod tests {
         // convergence runs on: 1.2° off.
         let carried = error_after_an_overconfident_start(0.0);
         assert!(carried > 1.0, "{carried}°");
+    }
+
+    /// A learned model right within 0.5°, its samples' tilt error σ
+    /// `tilt_deg(t)`; the σ sent at 60 s, degrees.
+    fn sigma_with_a_tilt(tilt_deg: impl Fn(f64) -> f64) -> f64 {
+        let mut f = HeadingFusion::new(15.0);
+        let mut rng = crate::estimator::rng::SplitMix64::new(3);
+        for k in 0..600 {
+            let t = k as f64 * 0.1;
+            let est = Estimate {
+                heading_rad: 1.0 + 0.5f64.to_radians() * rng.normal(),
+                variance_rad2: 0.5f64.to_radians().powi(2),
+            };
+            let systematic = Systematic {
+                anomaly_variance_rad2: 0.0,
+                tilt_variance_rad2: tilt_deg(t).to_radians().powi(2),
+            };
+            f.update(t, &est, 1.0, on(1.0, None), Standing::Ready, systematic);
+        }
+        f.heading(60.0, 1.0).unwrap().1.sqrt().to_degrees()
+    }
+
+    #[test]
+    fn a_tilts_error_is_not_averaged_away_and_a_moments_doubt_soon_fades() {
+        let none = sigma_with_a_tilt(|_| 0.0);
+        // A tilt 1° uncertain in heading for the last minute: the fused
+        // heading holds all of it, not a τ-average of white noise.
+        let sustained = sigma_with_a_tilt(|_| 1.0);
+        assert!(
+            sustained > 0.95 && sustained < 1.1,
+            "{sustained}° ({none}°)"
+        );
+        // 4.5° for one second, 30 s ago: about a tenth of a degree is left.
+        let spike = sigma_with_a_tilt(|t| if (30.0..31.0).contains(&t) { 4.5 } else { 0.0 });
+        assert!(spike < none + 0.2 && spike > none, "{spike}° ({none}°)");
     }
 }

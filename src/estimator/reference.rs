@@ -96,8 +96,9 @@ pub struct Reference {
     pub attitude_variance_rad2: f64,
     pub gsf_used: bool,
     pub course_used: bool,
-    /// ATTITUDE less the rover's track yaw, where that is confident: an
-    /// error of the reference that owes nothing to the model.
+    /// This reference less the rover's track yaw, where that is confident:
+    /// the reference's error, as far as the track has not already taken its
+    /// share of it, that owes nothing to the model.
     pub track_gap_rad: Option<f64>,
 }
 
@@ -161,10 +162,10 @@ impl TrainingReference {
             Vec::new()
         };
         self.learn(attitude_yaw_rad, &others);
-        let track_gap_rad = others
+        let track = others
             .iter()
             .find(|o| !o.2 && o.1 <= CONFIDENT_SIGMA_RAD.powi(2))
-            .map(|o| angle::diff(attitude_yaw_rad, o.0));
+            .map(|o| o.0);
         let att_var = self.attitude_variance_rad2(attitude_yaw_rad);
         let mut weight = 1.0 / att_var;
         let mut shift = 0.0;
@@ -184,13 +185,14 @@ impl TrainingReference {
                 course_used = true;
             }
         }
+        let yaw_rad = angle::wrap_pi(attitude_yaw_rad + shift / weight);
         Reference {
-            yaw_rad: angle::wrap_pi(attitude_yaw_rad + shift / weight),
+            yaw_rad,
             variance_rad2: 1.0 / weight,
             attitude_variance_rad2: att_var,
             gsf_used,
             course_used,
-            track_gap_rad,
+            track_gap_rad: track.map(|k| angle::diff(yaw_rad, k)),
         }
     }
 
@@ -293,5 +295,30 @@ mod tests {
         assert_eq!(c.yaw_rad, deg(10.0));
         let c = r.combine(deg(10.0), &free(Some((20.0, f64::INFINITY))));
         assert_eq!(c.yaw_rad, deg(10.0));
+    }
+
+    #[test]
+    fn given_a_confident_track_the_gap_is_what_is_left_of_attitudes_error_in_the_reference() {
+        let mut r = TrainingReference::new(&TrainingConfig::default());
+        // ATTITUDE 0.8° off, once: its sector stays at the prior (1°); the
+        // rover's course right to 1°, so it takes half the reference.
+        let c = r.combine(
+            deg(30.8),
+            &CompassFree {
+                gsf: None,
+                course: Some(YawAt {
+                    t_s: 0.0,
+                    yaw_rad: deg(30.0),
+                    variance_rad2: deg(1.0).powi(2),
+                }),
+            },
+        );
+        assert!(c.course_used);
+        assert!((c.yaw_rad - deg(30.4)).abs() < deg(0.01));
+        // The model learns the reference: 0.4° of ATTITUDE's error is left in it.
+        let gap = c.track_gap_rad.unwrap();
+        assert!((gap - deg(0.4)).abs() < deg(0.01), "{}°", gap.to_degrees());
+        // Without a track there is no gap to tell.
+        assert_eq!(r.combine(deg(30.8), &free(None)).track_gap_rad, None);
     }
 }

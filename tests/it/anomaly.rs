@@ -1,6 +1,7 @@
 //! A magnetic anomaly during a GPS outage: the variance
 //! sent inflates, output stops while the field is far off, and resumes
-//! after; no heading sent in or near the anomaly is off by more than 3σ.
+//! after; what the anomaly adds to any heading sent in or near it is
+//! within 3σ.
 
 use crate::common;
 
@@ -19,13 +20,13 @@ const ANOMALY: Anomaly = Anomaly {
     strength_mgauss: 150.0,
 };
 
-fn run(model: &str) -> (Recorder, magbridge::core::bridge::Counters) {
+fn run(model: &str, anomalies: Vec<Anomaly>) -> (Recorder, magbridge::core::bridge::Counters) {
     let opts = SimOptions {
         scenario: Scenario::CarLoop,
         seconds: None,
         seed: 4,
         outages: vec![OUTAGE],
-        anomalies: vec![ANOMALY],
+        anomalies,
         ..Default::default()
     };
     let text = format!("[compensator]\nmodel = \"{model}\"\n");
@@ -36,7 +37,9 @@ fn run(model: &str) -> (Recorder, magbridge::core::bridge::Counters) {
 #[test]
 fn an_anomaly_in_an_outage_inflates_then_stops_then_resumes_and_never_lies() {
     for model in ["paper", "field"] {
-        let (rec, counters) = run(model);
+        let (rec, counters) = run(model, vec![ANOMALY]);
+        // The same run without the anomaly: the error it would have had.
+        let (clean, _) = run(model, vec![]);
         assert!(
             counters.anomaly_inflated > 0 && counters.anomaly_stopped > 0,
             "{model}: {counters:?}"
@@ -65,33 +68,37 @@ fn an_anomaly_in_an_outage_inflates_then_stops_then_resumes_and_never_lies() {
             "{model}: no output after the anomaly"
         );
         // The variance outside anomalies is the model's own; on this seed
-        // it already lets errors reach about 2.8σ before the anomaly. What
-        // the anomaly adds must be covered: no sent heading in or after it
-        // is both beyond 3σ and worse than the worst of the 30 s before.
-        let error_of = |(t, _, yaw, var): (f64, f64, f64, f64)| {
-            rec.truth_at(t)
-                .map(|truth| (angle::diff(yaw, truth).abs(), var.sqrt()))
+        // the outage's error already reaches about 3σ before the anomaly.
+        // What the anomaly adds must be covered: against the same heading
+        // without it, no sent heading in or after it is off by more than 3σ.
+        let clean_at = |t: f64| {
+            let i = clean.sent.partition_point(|s| s.0 < t - 1e-6);
+            clean
+                .sent
+                .get(i)
+                .filter(|s| (s.0 - t).abs() < 1e-6)
+                .map(|s| s.2)
         };
-        let before = in_window(ANOMALY.start_s - 30.0, ANOMALY.start_s)
-            .filter_map(error_of)
-            .map(|(e, _)| e)
-            .fold(0.0, f64::max);
         let mut worst: f64 = 0.0;
-        for (e, sigma) in in_window(ANOMALY.start_s, ANOMALY.end_s + 15.0).filter_map(error_of) {
+        let mut compared = 0;
+        for (t, _, yaw, var) in in_window(ANOMALY.start_s, ANOMALY.end_s + 15.0) {
+            let Some(without) = clean_at(t) else { continue };
+            let added = angle::diff(yaw, without).abs();
+            let sigma = var.sqrt();
             assert!(
-                e <= (3.0 * sigma).max(before),
-                "{model}: a sent heading {:.2}° off with σ {:.2}° (before: {:.2}°)",
-                e.to_degrees(),
-                sigma.to_degrees(),
-                before.to_degrees()
+                added <= 3.0 * sigma,
+                "{model}: the anomaly moved a sent heading {:.2}° with σ {:.2}°",
+                added.to_degrees(),
+                sigma.to_degrees()
             );
-            worst = worst.max(e / sigma);
+            worst = worst.max(added / sigma);
+            compared += 1;
         }
+        assert!(compared > 100, "{model}: {compared} headings compared");
         eprintln!(
-            "{model}: {counters:?}; σ peak {:.1}° vs {:.2}° before; worst {worst:.2}σ, before {:.2}°",
+            "{model}: {counters:?}; σ peak {:.1}° vs {:.2}° before; the anomaly's worst {worst:.2}σ",
             peak.sqrt().to_degrees(),
             typical.sqrt().to_degrees(),
-            before.to_degrees()
         );
     }
 }

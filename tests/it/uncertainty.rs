@@ -1,17 +1,15 @@
 //! The uncertainty sent, scored against the simulator's truth through real
 //! outages (the autopilot's yaw drifting, then swinging back when GPS
-//! returns), three seeds per scenario, the default model.
+//! returns), ten seeds per scenario, the default model.
 //!
 //! The band aimed at is 60–80 % of sent headings within 1σ and ≥ 93 % within
 //! 2σ. Every scenario is asserted at the 2σ target, the two rover courses
 //! included. At 1σ the copter survey, the car loop and the figure-8 are
-//! asserted in the band; the plane orbit (95 % on these seeds) and the rover
-//! courses (96 % and 98 %) are more cautious than that, and their bounds
+//! asserted in the band; the plane orbit (90 % on these seeds) and the rover
+//! courses (83 % and 80 %) are more cautious than that, and their bounds
 //! guard the measured level, not the target. The plane's model share,
-//! measured against the autopilot's yaw, holds the reference's own slow
-//! error, which the outage's error against the truth does not; the rovers'
-//! count ATTITUDE's slow gap from their course, more than their models
-//! took in of it.
+//! measured against the autopilot's yaw, holds that yaw's own error over
+//! the fusion's τ, which the outage's error against the truth does not.
 //!
 //! Two cases unlike the simulator's defaults are held to the 2σ target too:
 //! an EKF3-like reference with ArduPilot's compass timing, and more iron.
@@ -25,6 +23,10 @@ use magbridge::sim::{
 use magbridge::tlog::distort::distort;
 
 const OUTAGE: (f64, f64) = (360.0, 480.0);
+/// An outage's error is one draw of the iron's drift and the model's
+/// residuals: a seed's share within 1σ ranges from 30 to 100 %, so the band
+/// is judged on ten.
+const SEEDS: std::ops::RangeInclusive<u64> = 31..=40;
 
 /// Shares within 1σ and 2σ over the outage (and the 10 s after it, while
 /// GPS is not trusted yet), pooled over the seeds; and the mean σ over the
@@ -41,7 +43,7 @@ type Iron = ([f64; 3], [[f64; 3]; 3]);
 fn coverage_of(scenario: Scenario, base: SimOptions, iron: Option<Iron>) -> (f64, f64, f64, f64) {
     let (mut n, mut in1, mut in2) = (0usize, 0usize, 0usize);
     let (mut early, mut late) = (Vec::new(), Vec::new());
-    for seed in [31, 32, 33] {
+    for seed in SEEDS {
         let opts = SimOptions {
             scenario,
             seconds: None,
@@ -72,7 +74,8 @@ fn coverage_of(scenario: Scenario, base: SimOptions, iron: Option<Iron>) -> (f64
             }
         }
     }
-    assert!(n > 3 * 1100, "{scenario:?}: {n} headings sent");
+    let runs = SEEDS.count();
+    assert!(n > runs * 1100, "{scenario:?}: {n} headings sent");
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     (
         in1 as f64 / n as f64,
@@ -115,13 +118,13 @@ fn figure8_uncertainty_is_in_the_band() {
 
 #[test]
 fn plane_orbit_uncertainty_meets_the_2_sigma_target() {
-    assert_coverage(Scenario::PlaneOrbit, 0.60..=0.99);
+    assert_coverage(Scenario::PlaneOrbit, 0.60..=0.93);
 }
 
 #[test]
 fn the_rover_courses_uncertainty_meets_the_2_sigma_target() {
     for scenario in Scenario::COURSES {
-        assert_coverage(scenario, 0.60..=0.99);
+        assert_coverage(scenario, 0.60..=0.87);
     }
 }
 
@@ -154,7 +157,7 @@ fn assert_2_sigma_everywhere(
 /// error as far as manoeuvring leaves it in the reference, roll and pitch
 /// drifting without GPS) and ArduPilot's compass timing (a fresh field at
 /// 10 Hz, 100 ms older than RAW_IMU's time). The 2σ target holds on every
-/// scenario (97–100 % on these seeds); within 1σ it is cautious (89–93 %).
+/// scenario (93–100 % on these seeds); within 1σ 75–97 %.
 #[test]
 fn with_an_ekf3_reference_and_ardupilots_compass_timing_the_2_sigma_target_holds() {
     let base = SimOptions {
@@ -168,9 +171,9 @@ fn with_an_ekf3_reference_and_ardupilots_compass_timing_the_2_sigma_target_holds
 
 /// Unlike the defaults: hard iron of (150, −100, 80) mG and soft iron of
 /// up to 12 % on top of the simulator's own (15–80 mG horizontally, up to
-/// 6 %). The 2σ target holds on every scenario (98–100 % on these seeds);
-/// within 1σ the copter, the car and the figure-8 stay in the band (71 %,
-/// 73 %, 80 %), the plane is as cautious as without it (95 %).
+/// 6 %). The 2σ target holds on every scenario (94–100 % on these seeds);
+/// within 1σ the copter, the car and the figure-8 stay in the band (76 %,
+/// 72 %, 72 %), the plane is as cautious as without it (90 %).
 #[test]
 fn with_more_iron_the_2_sigma_target_holds() {
     let iron: Iron = (

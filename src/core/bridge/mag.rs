@@ -7,7 +7,7 @@ use crate::estimator::angle;
 use crate::estimator::anomaly::{self, Verdict};
 use crate::estimator::compensator::field::Calibration;
 use crate::estimator::compensator::{CompInput, Estimate};
-use crate::estimator::fusion::Trained;
+use crate::estimator::fusion::{Systematic, Trained};
 use crate::estimator::gps::GpsState;
 use crate::estimator::heading::{self, field_is_plausible, EarthField};
 use crate::estimator::inertial::Inertial;
@@ -220,7 +220,6 @@ impl Bridge {
             earth_field_ned_mgauss: earth_ned,
         };
         let mut compensated = self.model.predict(&x);
-        compensated.variance_rad2 += tilt_variance_rad2;
         let predicted = self.model.predicted_uncertainty(&x);
         match self.readiness.at_input(compensated.heading_rad, &predicted) {
             Some(Ok(())) => tracing::info!(t_s = p.t_s, "model ready at this heading and attitude"),
@@ -301,7 +300,7 @@ impl Bridge {
                 self.inertial.check_gyro_with_heading(
                     p.t_s,
                     compensated.heading_rad,
-                    compensated.variance_rad2 + anomaly_variance_rad2,
+                    compensated.variance_rad2 + anomaly_variance_rad2 + tilt_variance_rad2,
                 );
             }
             let inertial = &self.inertial;
@@ -322,10 +321,13 @@ impl Bridge {
                 base,
                 accepted,
                 self.readiness.standing(),
-                anomaly_variance_rad2,
+                Systematic {
+                    anomaly_variance_rad2,
+                    tilt_variance_rad2,
+                },
             );
         }
-        compensated.variance_rad2 += anomaly_variance_rad2;
+        compensated.variance_rad2 += anomaly_variance_rad2 + tilt_variance_rad2;
         obs.event(&Event::Mag(MagEvent {
             t_s: p.t_s,
             raw_rad: raw,
