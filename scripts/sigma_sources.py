@@ -13,7 +13,7 @@ within 1σ rises as the reference gets better, the reference's own error was
 in σ; where it falls, σ was carried by the reference's error rather than by
 what the model does not know.
 
-usage: scripts/sigma_sources.py [--seeds 31,32,33] [--bin target/release/magbridge]
+usage: scripts/sigma_sources.py [--seeds 31,...,40] [--bin target/release/magbridge]
            [--write docs/accuracy.md [--section sigma_sources]]
 """
 import argparse
@@ -33,9 +33,13 @@ SETTINGS = [
 ]
 
 
+# The seeds of tests/it/uncertainty.rs.
+DEFAULT_SEEDS = ",".join(str(s) for s in range(31, 41))
+
+
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--seeds", default="31,32,33")
+    ap.add_argument("--seeds", default=DEFAULT_SEEDS)
     ap.add_argument("--bin", default="target/release/magbridge")
     ap.add_argument("--write")
     ap.add_argument("--section", default="sigma_sources")
@@ -47,7 +51,7 @@ def main():
     for r in evaluate_simulated(a.bin, runs, ["field"]):
         k, sc, _ = os.path.basename(r["log"]).split("_")
         rows.setdefault((int(k), sc), []).append(r)
-    publish(table(rows), a, "sigma_sources.py", "31,32,33")
+    publish(table(rows), a, "sigma_sources.py", DEFAULT_SEEDS)
 
 
 def table(rows):
