@@ -36,10 +36,11 @@ use crate::estimator::readiness::Standing;
 /// course), the same average made from the heading less the reference
 /// trained on, against that reference; the reference's own slow error,
 /// which the model takes in over its memory and keeps through an outage,
-/// is then counted apart: its gap from the track yaw averaged over
-/// `TRACK_GAP_TAU_S`, less the gap's white noise, as a mean square. The
-/// track has already taken its share of the reference, so that gap is the
-/// part of ATTITUDE's error the track did not correct. Without
+/// is then counted apart: its gap from the track yaw averaged per heading
+/// sector over `TRACK_GAP_TAU_S`, less the gap's white noise, as a mean
+/// square (see `TrackGap`). The track has already taken its share of the
+/// reference, so that gap is the part of ATTITUDE's error the track did not
+/// correct. Without
 /// a track yaw, the offset itself, the error against the carried ATTITUDE,
 /// whose slow error then stands for what the model may have learned of
 /// its reference's. Since the last training sample the variance grows as
@@ -343,8 +344,8 @@ impl HeadingFusion {
                 let beta = 0.1 * a * a / (2.0 - a);
                 self.offset_rad = Some(angle::wrap_pi(predicted + alpha * nu));
                 // The tilt's error is much the same from one sample to the
-                // next: the offset keeps its τ-average whatever the weights,
-                // which a tilt's understated variance would not make small.
+                // next: the offset keeps its τ-average, whatever the weights
+                // (a sample's tilt variance may understate its error).
                 self.tilt_sigma_rad +=
                     alpha_tau * (tilt_variance_rad2.sqrt() - self.tilt_sigma_rad);
                 if let Some(zj) = zj {
@@ -376,8 +377,9 @@ impl HeadingFusion {
                 self.track_gap.add(gap, est.heading_rad, dt);
             }
             // With a track yaw to check ATTITUDE by, the fused error is the
-            // output's against the reference trained on, and that
-            // reference's slow error is counted apart (the track gap); without one,
+            // output's against the reference trained on, and what the
+            // model learned of that reference's error is counted apart (the
+            // track gap); without one,
             // against the carried yaw, whose slow error then stands for
             // what the model may have learned of its reference's.
             let errors = match (t.track_gap_rad, self.judged_offset_rad, zj) {
