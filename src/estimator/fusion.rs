@@ -40,10 +40,9 @@ use crate::estimator::readiness::Standing;
 /// sector over `TRACK_GAP_TAU_S`, less the gap's white noise, as a mean
 /// square (see `TrackGap`). The track has already taken its share of the
 /// reference, so that gap is the part of ATTITUDE's error the track did not
-/// correct. Without
-/// a track yaw, the offset itself, the error against the carried ATTITUDE,
-/// whose slow error then stands for what the model may have learned of
-/// its reference's. Since the last training sample the variance grows as
+/// correct. Without a track yaw, the offset itself, the error against the
+/// carried ATTITUDE, whose slow error then stands for what the model may
+/// have learned of its reference's. Since the last training sample the variance grows as
 /// [`Ageing`] measured on frozen copies of the model, and at least by
 /// `STALE_SIGMA_RAD_PER_S` per second (iron drifts, the model does not know
 /// it).
@@ -161,12 +160,16 @@ impl TrackGap {
                 total += w;
             }
         }
-        let v = if total > 0.0 { ms / total } else { 0.0 };
-        if v.is_finite() {
-            v.max(0.0)
-        } else {
-            0.0
-        }
+        finite_variance(if total > 0.0 { ms / total } else { 0.0 })
+    }
+}
+
+/// A variance as one to add: 0 for a negative, NaN or infinite one.
+fn finite_variance(v: f64) -> f64 {
+    if v.is_finite() {
+        v.max(0.0)
+    } else {
+        0.0
     }
 }
 
@@ -303,9 +306,8 @@ impl HeadingFusion {
         systematic: Systematic,
     ) {
         let learned = standing != Standing::Learning;
-        let nonneg = |v: f64| if v.is_finite() { v.max(0.0) } else { 0.0 };
-        let anomaly_variance_rad2 = nonneg(systematic.anomaly_variance_rad2);
-        let tilt_variance_rad2 = nonneg(systematic.tilt_variance_rad2);
+        let anomaly_variance_rad2 = finite_variance(systematic.anomaly_variance_rad2);
+        let tilt_variance_rad2 = finite_variance(systematic.tilt_variance_rad2);
         let extra_variance_rad2 = anomaly_variance_rad2 + tilt_variance_rad2;
         let zj = trained
             .map(|t| angle::diff(est.heading_rad, t.reference_rad))
@@ -377,11 +379,11 @@ impl HeadingFusion {
                 self.track_gap.add(gap, est.heading_rad, dt);
             }
             // With a track yaw to check ATTITUDE by, the fused error is the
-            // output's against the reference trained on, and what the
-            // model learned of that reference's error is counted apart (the
-            // track gap); without one,
-            // against the carried yaw, whose slow error then stands for
-            // what the model may have learned of its reference's.
+            // output's against the reference trained on, and what the model
+            // learned of that reference's error is counted apart (the track
+            // gap); without one, against the carried yaw, whose slow error
+            // then stands for what the model may have learned of its
+            // reference's.
             let errors = match (t.track_gap_rad, self.judged_offset_rad, zj) {
                 (Some(_), Some(j), Some(zj)) => Some((j, zj)),
                 _ => self.offset_rad.map(|o| (o, z)),
