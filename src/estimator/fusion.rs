@@ -59,6 +59,14 @@ use crate::estimator::readiness::Standing;
 /// variance, fading with τ, and the heading error of a tilt less certain
 /// than training's (the autopilot's roll and pitch drift without GPS),
 /// much the same from one sample to the next, as its τ-averaged σ.
+///
+/// A magnetometer whose delay is known only roughly (a compass read at
+/// 10 Hz, its delay not yet learned) lags the yaw by the delay's error
+/// times the turn rate: the same in every sample of a turn, none on a
+/// straight. The offset holds the delay's error times the yaw rate averaged
+/// as the offset is; that variance is counted at the moment's turn rate,
+/// and its mean over training taken out of the fused error the model's
+/// share is scaled by, which held it as an average over turns and straights.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct HeadingFusion {
     tau_s: f64,
@@ -102,6 +110,18 @@ pub struct HeadingFusion {
     judged_offset_rad: Option<f64>,
     #[serde(default)]
     track_gap: TrackGap,
+    /// The earth-frame yaw rate averaged as the offset is, rad/s: a
+    /// magnetometer `D` late puts `−D` times it into the offset.
+    #[serde(default)]
+    turn_mean_rad_s: f64,
+    /// The mean square of the delay's error, s², as last told.
+    #[serde(default)]
+    delay_variance_s2: f64,
+    /// Over training, the mean square of the fused error that the delay's
+    /// error explains, rad²: a part of `fused_ms_rad2` counted apart, at
+    /// the turn rate of the moment.
+    #[serde(default)]
+    timing_ms_rad2: f64,
 }
 
 /// A training sample the fusion is told of: the model trained on
@@ -200,13 +220,17 @@ impl IronDrift {
     }
 }
 
-/// What a sample holds on top of the model's own variance, rad²: a field
+/// What a sample holds on top of the model's own variance: a field
 /// anomaly's (see [`crate::estimator::anomaly`]) and the heading error of a
-/// tilt less certain than training's.
+/// tilt less certain than training's, rad²; and what a magnetometer delay
+/// known only to within `delay_variance_s2` (a mean square, s²) makes of
+/// the yaw rate `yaw_rate_rad_s` then.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Systematic {
     pub anomaly_variance_rad2: f64,
     pub tilt_variance_rad2: f64,
+    pub yaw_rate_rad_s: f64,
+    pub delay_variance_s2: f64,
 }
 
 /// Memory of the fused/per-sample variance ratio, seconds.
@@ -241,6 +265,9 @@ impl HeadingFusion {
             heading_mean: [0.0; 2],
             judged_offset_rad: None,
             track_gap: TrackGap::default(),
+            turn_mean_rad_s: 0.0,
+            delay_variance_s2: 0.0,
+            timing_ms_rad2: 0.0,
         }
     }
 
@@ -280,10 +307,13 @@ impl HeadingFusion {
         self.ageing = ageing;
     }
 
-    /// The share of the per-sample variance left after fusion, in (0, 1].
+    /// The share of the per-sample variance left after fusion, in (0, 1],
+    /// without what the delay's error explains (counted at the moment's
+    /// turn rate instead).
     fn variance_ratio(&self) -> f64 {
-        if self.sample_ms_rad2 > 0.0 && self.fused_ms_rad2.is_finite() {
-            (self.fused_ms_rad2 / self.sample_ms_rad2).clamp(0.05, 1.0)
+        let fused = self.fused_ms_rad2 - self.timing_ms_rad2;
+        if self.sample_ms_rad2 > 0.0 && fused.is_finite() {
+            (fused / self.sample_ms_rad2).clamp(0.05, 1.0)
         } else {
             1.0
         }
@@ -308,6 +338,12 @@ impl HeadingFusion {
         let learned = standing != Standing::Learning;
         let anomaly_variance_rad2 = finite_variance(systematic.anomaly_variance_rad2);
         let tilt_variance_rad2 = finite_variance(systematic.tilt_variance_rad2);
+        let yaw_rate_rad_s = if systematic.yaw_rate_rad_s.is_finite() {
+            systematic.yaw_rate_rad_s
+        } else {
+            0.0
+        };
+        self.delay_variance_s2 = finite_variance(systematic.delay_variance_s2);
         let extra_variance_rad2 = anomaly_variance_rad2 + tilt_variance_rad2;
         let zj = trained
             .map(|t| angle::diff(est.heading_rad, t.reference_rad))
@@ -359,6 +395,7 @@ impl HeadingFusion {
                 let (sin, cos) = est.heading_rad.sin_cos();
                 self.heading_mean[0] += alpha * (cos - self.heading_mean[0]);
                 self.heading_mean[1] += alpha * (sin - self.heading_mean[1]);
+                self.turn_mean_rad_s += alpha * (yaw_rate_rad_s - self.turn_mean_rad_s);
                 self.rate_rad_s =
                     (self.rate_rad_s + beta * nu / dt).clamp(-MAX_DRIFT_RAD_S, MAX_DRIFT_RAD_S);
             }
@@ -368,6 +405,7 @@ impl HeadingFusion {
                 self.rate_rad_s = 0.0;
                 let (sin, cos) = est.heading_rad.sin_cos();
                 self.heading_mean = [cos, sin];
+                self.turn_mean_rad_s = yaw_rate_rad_s;
                 self.judged_offset_rad = zj;
                 self.tilt_sigma_rad = tilt_variance_rad2.sqrt();
                 self.weight_sum = 1.0 / (est.variance_rad2 + extra_variance_rad2).max(1e-12);
@@ -394,6 +432,7 @@ impl HeadingFusion {
                 let w = window_weight(self.scored, dt, VARIANCE_WINDOW_S);
                 self.fused_ms_rad2 += w * (o * o - self.fused_ms_rad2);
                 self.sample_ms_rad2 += w * (z * z - self.sample_ms_rad2);
+                self.timing_ms_rad2 += w * (self.timing_variance_rad2() - self.timing_ms_rad2);
             }
         }
         if trained.is_some() {
@@ -410,6 +449,12 @@ impl HeadingFusion {
         self.extra_variance_rad2 = anomaly_variance_rad2.max(kept);
         self.last_t_s = self.last_t_s.max(t_s);
         self.variance_rad2 = est.variance_rad2;
+    }
+
+    /// What the delay's error puts into the offset at the yaw rate it
+    /// holds now, rad².
+    fn timing_variance_rad2(&self) -> f64 {
+        finite_variance(self.turn_mean_rad_s * self.turn_mean_rad_s * self.delay_variance_s2)
     }
 
     pub fn reset(&mut self) {
@@ -440,6 +485,7 @@ impl HeadingFusion {
                 + self.track_gap.variance_rad2()
                 + self.extra_variance_rad2
                 + self.tilt_sigma_rad * self.tilt_sigma_rad
+                + self.timing_variance_rad2()
                 + drift
                 + stale,
         ))
@@ -691,6 +737,7 @@ mod tests {
             let systematic = Systematic {
                 anomaly_variance_rad2: 0.0,
                 tilt_variance_rad2: tilt_deg(t).to_radians().powi(2),
+                ..Systematic::default()
             };
             f.update(t, &est, 1.0, on(1.0, None), Standing::Ready, systematic);
         }
@@ -710,5 +757,61 @@ mod tests {
         // 4.5° for one second, 30 s ago: about a tenth of a degree is left.
         let spike = sigma_with_a_tilt(|t| if (30.0..31.0).contains(&t) { 4.5 } else { 0.0 });
         assert!(spike < none + 0.2 && spike > none, "{spike}° ({none}°)");
+    }
+
+    /// A magnetometer 100 ms late, over 400 s of 20 s straights and 20 s
+    /// turns at 15°/s; the delay known to within `delay_sigma_s`. The worst
+    /// |error| / σ over the last 200 s, at the end of the turns and of the
+    /// straights.
+    fn timing_error_in_sigmas(delay_sigma_s: f64) -> (f64, f64) {
+        let delay_s = 0.1;
+        let rate = |t: f64| {
+            if (t / 20.0) as u64 % 2 == 1 {
+                15f64.to_radians()
+            } else {
+                0.0
+            }
+        };
+        let mut f = HeadingFusion::new(15.0);
+        let mut rng = crate::estimator::rng::SplitMix64::new(4);
+        let (mut yaw, mut worst_turn, mut worst_straight) = (0.0, 0.0f64, 0.0f64);
+        for k in 0..4000 {
+            let t = k as f64 * 0.1;
+            yaw += rate(t) * 0.1;
+            let est = Estimate {
+                heading_rad: angle::wrap_pi(
+                    yaw - rate(t) * delay_s + 0.3f64.to_radians() * rng.normal(),
+                ),
+                variance_rad2: 0.5f64.to_radians().powi(2),
+            };
+            let systematic = Systematic {
+                yaw_rate_rad_s: rate(t),
+                delay_variance_s2: delay_sigma_s * delay_sigma_s,
+                ..Systematic::default()
+            };
+            f.update(t, &est, yaw, on(yaw, None), Standing::Ready, systematic);
+            // The last second of each straight and each turn.
+            if t >= 200.0 && t % 20.0 >= 19.0 {
+                let (h, var) = f.heading(t, yaw).unwrap();
+                let ratio = angle::diff(h, yaw).abs() / var.sqrt();
+                if rate(t) > 0.0 {
+                    worst_turn = worst_turn.max(ratio);
+                } else {
+                    worst_straight = worst_straight.max(ratio);
+                }
+            }
+        }
+        (worst_turn, worst_straight)
+    }
+
+    #[test]
+    fn a_late_magnetometer_costs_sigma_in_the_turns_and_not_on_the_straights() {
+        // The delay unknown to within its size: a turn's error is covered.
+        let (turn, straight) = timing_error_in_sigmas(0.1);
+        assert!(turn < 1.5, "turn: {turn} σ");
+        assert!(straight < 1.5, "straight: {straight} σ");
+        // Counted only as the training's average, a turn's error is not.
+        let (turn0, _) = timing_error_in_sigmas(0.0);
+        assert!(turn0 > 2.0, "without the delay's variance: {turn0} σ");
     }
 }

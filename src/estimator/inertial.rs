@@ -64,6 +64,13 @@ const OWN_TILT_CHECK_S: f64 = 120.0;
 /// axes of a tilt error (the inclination sees only the one about magnetic
 /// east), short enough to follow a braking or a turn.
 const FIELD_TILT_MEMORY_S: f64 = 5.0;
+/// A delay not known, for a compass read more slowly than RAW_IMU is sent,
+/// is anywhere up to this, s: ArduPilot's 10 Hz compass reaches RAW_IMU
+/// 40–130 ms late (measured in its simulator).
+const UNKNOWN_DELAY_MAX_S: f64 = 0.15;
+/// The share of repeated vectors that shows a compass read more slowly
+/// than RAW_IMU is sent (ArduPilot's: 43–68 %).
+const SLOW_COMPASS_REPEATS: f64 = 0.25;
 
 /// The compass-free yaws at one time, each with its variance.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -103,6 +110,8 @@ pub struct Inertial {
     field_tilt_ms: Option<(f64, f64, f64)>,
     /// GPS is lost to us but not to the autopilot.
     autopilot_aided: bool,
+    /// The earth-frame yaw rate of the last IMU sample, rad/s.
+    yaw_rate_rad_s: Option<f64>,
 }
 
 impl Inertial {
@@ -145,6 +154,7 @@ impl Inertial {
             outage_gap_ms_rad2: None,
             field_tilt_ms: None,
             autopilot_aided: false,
+            yaw_rate_rad_s: None,
         }
     }
 
@@ -269,7 +279,8 @@ impl Inertial {
             self.gsf
                 .predict(dt, imu.gyro_rad_s, imu.specific_force_m_s2, roll, pitch);
         }
-        if let Some(rate) = earth_yaw_rate_rad_s(imu.gyro_rad_s, roll, pitch) {
+        self.yaw_rate_rad_s = earth_yaw_rate_rad_s(imu.gyro_rad_s, roll, pitch);
+        if let Some(rate) = self.yaw_rate_rad_s {
             self.course.push_yaw_rate(t_s, rate);
         }
         if let Some(yaw) = self.gyro.integrated_yaw_rad() {
@@ -483,6 +494,39 @@ impl Inertial {
     /// The delay in use, ms (0 while it is not known and none is configured).
     pub fn mag_delay_ms(&self) -> f64 {
         self.mag_delay_in_use_s() * 1e3
+    }
+
+    /// The earth-frame yaw rate of the last IMU sample, rad/s.
+    pub fn yaw_rate_rad_s(&self) -> Option<f64> {
+        self.yaw_rate_rad_s.filter(|r| r.is_finite())
+    }
+
+    /// How uncertain the field's time is, as the mean square of the error
+    /// in the delay in use, s²: none for a configured delay; an estimate's
+    /// variance where one is in use; without one, none for a compass read
+    /// as often as RAW_IMU is sent, and for one read more slowly (its
+    /// vectors repeat) any delay up to `UNKNOWN_DELAY_MAX_S`, uniformly.
+    pub fn mag_delay_variance_s2(&self) -> f64 {
+        match self.delay.estimate() {
+            DelayEstimate::Fixed { .. } => 0.0,
+            DelayEstimate::Estimated { sigma_s, .. } => sigma_s * sigma_s,
+            DelayEstimate::Provisional { sigma_s, .. } if self.mag_delay_in_use_s() > 0.0 => {
+                sigma_s * sigma_s
+            }
+            _ if self.compass_slower_than_messages() => {
+                UNKNOWN_DELAY_MAX_S * UNKNOWN_DELAY_MAX_S / 3.0
+            }
+            _ => 0.0,
+        }
+    }
+
+    /// Whether the compass is read more slowly than RAW_IMU is sent: a
+    /// share of its vectors repeat the one before (not counting a still
+    /// vehicle's held field).
+    fn compass_slower_than_messages(&self) -> bool {
+        let c = self.freshness.counters();
+        let seen = c.fresh + c.repeat;
+        seen > 0 && c.repeat as f64 >= SLOW_COMPASS_REPEATS * seen as f64
     }
 
     /// The compass's own update rate, Hz.

@@ -324,6 +324,8 @@ impl Bridge {
                 Systematic {
                     anomaly_variance_rad2,
                     tilt_variance_rad2,
+                    yaw_rate_rad_s: self.inertial.yaw_rate_rad_s().unwrap_or(0.0),
+                    delay_variance_s2: self.inertial.mag_delay_variance_s2(),
                 },
             );
         }
