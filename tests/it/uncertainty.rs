@@ -153,6 +153,16 @@ fn assert_2_sigma_everywhere(
     within_1_sigma
 }
 
+/// The EKF3-like autopilot and ArduPilot's compass timing (see below).
+fn ekf3_with_ardupilots_compass_timing() -> SimOptions {
+    SimOptions {
+        autopilot: AutopilotKind::Ekf3,
+        mag_rate_hz: Some(ARDUPILOT_MAG_RATE_HZ),
+        mag_delay_ms: ARDUPILOT_MAG_DELAY_MS,
+        ..SimOptions::default()
+    }
+}
+
 /// Unlike the defaults: ATTITUDE from the EKF3-like autopilot (the compass's
 /// error as far as manoeuvring leaves it in the reference, roll and pitch
 /// drifting without GPS) and ArduPilot's compass timing (a fresh field at
@@ -160,12 +170,7 @@ fn assert_2_sigma_everywhere(
 /// scenario (93–100 % on these seeds); within 1σ 75–97 %.
 #[test]
 fn with_an_ekf3_reference_and_ardupilots_compass_timing_the_2_sigma_target_holds() {
-    let base = SimOptions {
-        autopilot: AutopilotKind::Ekf3,
-        mag_rate_hz: Some(ARDUPILOT_MAG_RATE_HZ),
-        mag_delay_ms: ARDUPILOT_MAG_DELAY_MS,
-        ..SimOptions::default()
-    };
+    let base = ekf3_with_ardupilots_compass_timing();
     assert_2_sigma_everywhere("EKF3", &base, None);
 }
 
@@ -176,12 +181,7 @@ fn with_an_ekf3_reference_and_ardupilots_compass_timing_the_2_sigma_target_holds
 /// which the tilt's σ does not fully cover.
 #[test]
 fn with_an_ekf3_reference_the_rover_courses_meet_the_2_sigma_target() {
-    let base = SimOptions {
-        autopilot: AutopilotKind::Ekf3,
-        mag_rate_hz: Some(ARDUPILOT_MAG_RATE_HZ),
-        mag_delay_ms: ARDUPILOT_MAG_DELAY_MS,
-        ..SimOptions::default()
-    };
+    let base = ekf3_with_ardupilots_compass_timing();
     for (scenario, least_within_1_sigma) in Scenario::COURSES.into_iter().zip([0.60, 0.55]) {
         let (c1, c2, early, late) = coverage_of(scenario, base.clone(), None);
         eprintln!("{scenario:?}, EKF3: within 1σ {c1:.3}, 2σ {c2:.3}; σ {early:.2}° → {late:.2}°");
