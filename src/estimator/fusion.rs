@@ -762,8 +762,8 @@ mod tests {
     /// A magnetometer 100 ms late, over 400 s of 20 s straights and 20 s
     /// turns at 15°/s; the delay known to within `delay_sigma_s`. The worst
     /// |error| / σ over the last 200 s, at the end of the turns and of the
-    /// straights.
-    fn timing_error_in_sigmas(delay_sigma_s: f64) -> (f64, f64) {
+    /// straights, and the largest σ there, degrees.
+    fn timing_error_in_sigmas(delay_sigma_s: f64) -> ([f64; 2], [f64; 2]) {
         let delay_s = 0.1;
         let rate = |t: f64| {
             if (t / 20.0) as u64 % 2 == 1 {
@@ -774,7 +774,7 @@ mod tests {
         };
         let mut f = HeadingFusion::new(15.0);
         let mut rng = crate::estimator::rng::SplitMix64::new(4);
-        let (mut yaw, mut worst_turn, mut worst_straight) = (0.0, 0.0f64, 0.0f64);
+        let (mut yaw, mut turn, mut straight) = (0.0, [0.0f64; 2], [0.0f64; 2]);
         for k in 0..4000 {
             let t = k as f64 * 0.1;
             yaw += rate(t) * 0.1;
@@ -793,25 +793,32 @@ mod tests {
             // The last second of each straight and each turn.
             if t >= 200.0 && t % 20.0 >= 19.0 {
                 let (h, var) = f.heading(t, yaw).unwrap();
-                let ratio = angle::diff(h, yaw).abs() / var.sqrt();
-                if rate(t) > 0.0 {
-                    worst_turn = worst_turn.max(ratio);
+                let worst = if rate(t) > 0.0 {
+                    &mut turn
                 } else {
-                    worst_straight = worst_straight.max(ratio);
-                }
+                    &mut straight
+                };
+                worst[0] = worst[0].max(angle::diff(h, yaw).abs() / var.sqrt());
+                worst[1] = worst[1].max(var.sqrt().to_degrees());
             }
         }
-        (worst_turn, worst_straight)
+        (turn, straight)
     }
 
     #[test]
     fn a_late_magnetometer_costs_sigma_in_the_turns_and_not_on_the_straights() {
         // The delay unknown to within its size: a turn's error is covered.
         let (turn, straight) = timing_error_in_sigmas(0.1);
-        assert!(turn < 1.5, "turn: {turn} σ");
-        assert!(straight < 1.5, "straight: {straight} σ");
+        assert!(turn[0] < 1.5, "turn: {} σ", turn[0]);
+        assert!(straight[0] < 1.5, "straight: {} σ", straight[0]);
+        // σ is the larger in the turns, not an average over both.
+        assert!(straight[1] < 0.8 * turn[1], "σ {straight:?} vs {turn:?}");
         // Counted only as the training's average, a turn's error is not.
         let (turn0, _) = timing_error_in_sigmas(0.0);
-        assert!(turn0 > 2.0, "without the delay's variance: {turn0} σ");
+        assert!(
+            turn0[0] > 2.0,
+            "without the delay's variance: {} σ",
+            turn0[0]
+        );
     }
 }
