@@ -471,14 +471,26 @@ impl Inertial {
         stamp_s - self.mag_delay_in_use_s()
     }
 
-    /// The delay in use, s. A provisional estimate is used on ground
+    /// The delay in use, s.
+    fn mag_delay_in_use_s(&self) -> f64 {
+        self.delay_in_use().map_or(0.0, |(d, _)| d)
+    }
+
+    /// The delay in use, s, and the mean square of its error, s²; `None`
+    /// while it is unknown. A provisional estimate is used on ground
     /// vehicles only: an aircraft banks with every change of its turn rate,
     /// and the tilt's heading error then leaks into the lag (27 ± 6 ms found
     /// on the simulated copter survey, whose field is on time).
-    fn mag_delay_in_use_s(&self) -> f64 {
+    fn delay_in_use(&self) -> Option<(f64, f64)> {
         match self.delay.estimate() {
-            DelayEstimate::Provisional { .. } if self.vehicle != VehicleKind::Ground => 0.0,
-            _ => self.delay.delay_s().unwrap_or(0.0),
+            DelayEstimate::Fixed { delay_s } => Some((delay_s, 0.0)),
+            DelayEstimate::Estimated {
+                delay_s, sigma_s, ..
+            } => Some((delay_s, sigma_s * sigma_s)),
+            DelayEstimate::Provisional {
+                delay_s, sigma_s, ..
+            } if self.vehicle == VehicleKind::Ground => Some((delay_s, sigma_s * sigma_s)),
+            DelayEstimate::Provisional { .. } | DelayEstimate::Unknown(_) => None,
         }
     }
 
@@ -507,16 +519,12 @@ impl Inertial {
     /// as often as RAW_IMU is sent, and for one read more slowly (its
     /// vectors repeat) any delay up to `UNKNOWN_DELAY_MAX_S`, uniformly.
     pub fn mag_delay_variance_s2(&self) -> f64 {
-        match self.delay.estimate() {
-            DelayEstimate::Fixed { .. } => 0.0,
-            DelayEstimate::Estimated { sigma_s, .. } => sigma_s * sigma_s,
-            DelayEstimate::Provisional { sigma_s, .. } if self.mag_delay_in_use_s() > 0.0 => {
-                sigma_s * sigma_s
-            }
-            _ if self.compass_slower_than_messages() => {
+        match self.delay_in_use() {
+            Some((_, variance_s2)) => variance_s2,
+            None if self.compass_slower_than_messages() => {
                 UNKNOWN_DELAY_MAX_S * UNKNOWN_DELAY_MAX_S / 3.0
             }
-            _ => 0.0,
+            None => 0.0,
         }
     }
 
