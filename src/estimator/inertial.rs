@@ -71,6 +71,8 @@ const UNKNOWN_DELAY_MAX_S: f64 = 0.15;
 /// The share of repeated vectors that shows a compass read more slowly
 /// than RAW_IMU is sent (ArduPilot's: 43–68 %).
 const SLOW_COMPASS_REPEATS: f64 = 0.25;
+/// The least σ the autopilot's GPS-aided roll and pitch are taken to have.
+const MIN_AIDED_TILT_SIGMA_RAD: f64 = 0.05 * std::f64::consts::PI / 180.0;
 
 /// The compass-free yaws at one time, each with its variance.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -332,12 +334,12 @@ impl Inertial {
     /// with GPS, and never more than it can drift in the time since GPS was
     /// lost (degrees over the first minute).
     pub fn autopilot_tilt_sigma_rad(&self, t_s: f64) -> f64 {
+        let aided = self.aided_tilt_sigma_rad();
         let Some(t0) = self.lost_since_s.filter(|_| !self.autopilot_aided) else {
-            return AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD;
+            return aided;
         };
         let degraded = ((t_s - t0) / AUTOPILOT_TILT_DEGRADE_S).clamp(0.0, 1.0);
-        let most = AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD
-            .hypot(AUTOPILOT_TILT_SIGMA_WITHOUT_GPS_RAD * degraded);
+        let most = aided.hypot(AUTOPILOT_TILT_SIGMA_WITHOUT_GPS_RAD * degraded);
         // The gap the field puts on our tilt is not the autopilot's drift;
         // what it puts on the autopilot's is.
         let field = self.field_tilt_evidence_rad2();
@@ -349,14 +351,28 @@ impl Inertial {
         } else {
             0.0
         };
-        let shown = AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD
-            .hypot(drift)
-            .max((-field).max(0.0).sqrt());
+        let shown = aided.hypot(drift).max((-field).max(0.0).sqrt());
         if shown.is_finite() {
             shown.min(most)
         } else {
             most
         }
+    }
+
+    /// The σ of the autopilot's GPS-aided roll and pitch: the prior
+    /// `AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD`, or less where ours was shown
+    /// nearer it than that with GPS (the two filters' distance bounds what
+    /// is not common to them; what is common, an accelerometer's bias, stays
+    /// the same without GPS and the model has learned it), at least
+    /// `MIN_AIDED_TILT_SIGMA_RAD`.
+    fn aided_tilt_sigma_rad(&self) -> f64 {
+        let shown = self
+            .own_tilt_ms_rad2
+            .filter(|v| v.is_finite())
+            .map_or(f64::INFINITY, |v| v.max(0.0).sqrt());
+        AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD
+            .min(shown)
+            .max(MIN_AIDED_TILT_SIGMA_RAD)
     }
 
     /// Our roll and pitch nearest `t_s` in the recent history, rad.
@@ -433,10 +449,12 @@ impl Inertial {
     }
 
     /// The variance a tilt choice adds to a heading beyond what training
-    /// saw (levelled with the autopilot's GPS-aided tilt): the model's own
-    /// variance already holds that much. `magnetic_heading_rad` and
-    /// `inclination_rad` where the vehicle is.
+    /// saw (levelled with the autopilot's GPS-aided tilt, of the σ
+    /// `aided_tilt_sigma_rad` gives): the model's own variance already
+    /// holds that much. `magnetic_heading_rad` and `inclination_rad` where
+    /// the vehicle is.
     pub fn tilt_heading_variance_rad2(
+        &self,
         choice: &TiltChoice,
         magnetic_heading_rad: f64,
         inclination_rad: f64,
@@ -450,8 +468,7 @@ impl Inertial {
                 inclination_rad,
             )
         };
-        let extra =
-            sigma(choice.sigma_rad).powi(2) - sigma(AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD).powi(2);
+        let extra = sigma(choice.sigma_rad).powi(2) - sigma(self.aided_tilt_sigma_rad()).powi(2);
         if extra.is_finite() {
             extra.max(0.0)
         } else {
@@ -720,6 +737,34 @@ mod tests {
         assert!(i.autopilot_tilt_sigma_rad(80.0) < 0.5_f64.to_radians());
     }
 
+    /// At rest with GPS, the autopilot's roll `roll_deg` off ours: its
+    /// GPS-aided σ then, degrees.
+    fn aided_sigma_with_the_autopilot_off_by(roll_deg: f64) -> f64 {
+        let mut i = Inertial::new(None, 0.0);
+        for k in 0..3000 {
+            i.on_imu(
+                f64::from(k) * 0.04,
+                &imu_at_rest(),
+                Some((roll_deg.to_radians(), 0.0)),
+            );
+        }
+        i.autopilot_tilt_sigma_rad(120.0).to_degrees()
+    }
+
+    #[test]
+    fn given_ours_near_the_autopilots_tilt_with_gps_then_its_aided_sigma_is_no_more_than_their_distance(
+    ) {
+        // 0.1° in roll, none in pitch: 0.07° per axis.
+        let near = aided_sigma_with_the_autopilot_off_by(0.1);
+        assert!((near - 0.1 / 2f64.sqrt()).abs() < 0.01, "{near}°");
+        // Far apart, the distance says nothing of the autopilot's: the prior.
+        let far = aided_sigma_with_the_autopilot_off_by(2.0);
+        assert!(
+            (far - AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD.to_degrees()).abs() < 1e-9,
+            "{far}°"
+        );
+    }
+
     #[test]
     fn given_an_outage_forced_on_a_recording_when_the_tilts_part_then_the_autopilots_stays_trusted()
     {
@@ -727,6 +772,7 @@ mod tests {
         for k in 0..300 {
             i.on_imu(f64::from(k) * 0.04, &imu_at_rest(), Some((0.0, 0.0)));
         }
+        let aided = i.autopilot_tilt_sigma_rad(12.0);
         // The recording's autopilot still had GPS: a gap is ours to explain.
         i.set_gps_healthy(12.0, false, true);
         for k in 300..2000 {
@@ -736,10 +782,7 @@ mod tests {
                 Some((3f64.to_radians(), 0.0)),
             );
         }
-        assert_eq!(
-            i.autopilot_tilt_sigma_rad(80.0),
-            AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD
-        );
+        assert_eq!(i.autopilot_tilt_sigma_rad(80.0), aided);
     }
 
     #[test]

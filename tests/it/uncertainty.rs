@@ -6,7 +6,7 @@
 //! 2σ. Every scenario is asserted at the 2σ target, the two rover courses
 //! included. At 1σ the copter survey, the car loop and the figure-8 are
 //! asserted in the band; the plane orbit (90 % on these seeds) and the rover
-//! courses (83 % and 80 %) are more cautious than that, and their bounds
+//! courses (81 % and 80 %) are more cautious than that, and their bounds
 //! guard the measured level, not the target. The plane's model share,
 //! measured against the autopilot's yaw, holds that yaw's own error over
 //! the fusion's τ, which the outage's error against the truth does not.
@@ -128,20 +128,24 @@ fn the_rover_courses_uncertainty_meets_the_2_sigma_target() {
     }
 }
 
-/// Every scenario simulated as `base` does and distorted by `iron`: the
-/// 2σ target and at least 60 % within 1σ; each one's share within 1σ.
+/// The vehicles other than the rover courses.
+const VEHICLES: [Scenario; 4] = [
+    Scenario::CarLoop,
+    Scenario::CopterSurvey,
+    Scenario::Figure8,
+    Scenario::PlaneOrbit,
+];
+
+/// Each of `scenarios` simulated as `base` does and distorted by `iron`:
+/// the 2σ target and at least 60 % within 1σ; each one's share within 1σ.
 fn assert_2_sigma_everywhere(
+    scenarios: impl IntoIterator<Item = Scenario>,
     label: &str,
     base: &SimOptions,
     iron: Option<Iron>,
 ) -> Vec<(Scenario, f64)> {
     let mut within_1_sigma = Vec::new();
-    for scenario in [
-        Scenario::CarLoop,
-        Scenario::CopterSurvey,
-        Scenario::Figure8,
-        Scenario::PlaneOrbit,
-    ] {
+    for scenario in scenarios {
         let (c1, c2, early, late) = coverage_of(scenario, base.clone(), iron);
         eprintln!(
             "{scenario:?}, {label}: within 1σ {c1:.3}, 2σ {c2:.3}; σ {early:.2}° → {late:.2}°"
@@ -167,30 +171,17 @@ fn ekf3_with_ardupilots_compass_timing() -> SimOptions {
 /// error as far as manoeuvring leaves it in the reference, roll and pitch
 /// drifting without GPS) and ArduPilot's compass timing (a fresh field at
 /// 10 Hz, 100 ms older than RAW_IMU's time). The 2σ target holds on every
-/// scenario (93–100 % on these seeds); within 1σ 75–97 %.
+/// scenario, the rover courses included (93–100 % on these seeds); within
+/// 1σ 62–97 %.
 #[test]
 fn with_an_ekf3_reference_and_ardupilots_compass_timing_the_2_sigma_target_holds() {
     let base = ekf3_with_ardupilots_compass_timing();
-    assert_2_sigma_everywhere("EKF3", &base, None);
-}
-
-/// The rover courses with the same EKF3-like autopilot and compass timing:
-/// the 2σ target holds (98 % and 94 % on these seeds); within 1σ the
-/// gentle course is short of the band's 60 % (58 %): its own tilt, used
-/// without GPS, is off by a steady 0.2–0.5° in roll through its long turns,
-/// which the tilt's σ does not fully cover.
-#[test]
-fn with_an_ekf3_reference_the_rover_courses_meet_the_2_sigma_target() {
-    let base = ekf3_with_ardupilots_compass_timing();
-    for (scenario, least_within_1_sigma) in Scenario::COURSES.into_iter().zip([0.60, 0.55]) {
-        let (c1, c2, early, late) = coverage_of(scenario, base.clone(), None);
-        eprintln!("{scenario:?}, EKF3: within 1σ {c1:.3}, 2σ {c2:.3}; σ {early:.2}° → {late:.2}°");
-        assert!(c2 >= 0.93, "{scenario:?}, EKF3: within 2σ {c2:.3}");
-        assert!(
-            c1 >= least_within_1_sigma,
-            "{scenario:?}, EKF3: within 1σ {c1:.3}"
-        );
-    }
+    assert_2_sigma_everywhere(
+        VEHICLES.into_iter().chain(Scenario::COURSES),
+        "EKF3",
+        &base,
+        None,
+    );
 }
 
 /// Unlike the defaults: hard iron of (150, −100, 80) mG and soft iron of
@@ -204,7 +195,8 @@ fn with_more_iron_the_2_sigma_target_holds() {
         [150.0, -100.0, 80.0],
         [[1.12, 0.06, -0.03], [0.06, 0.90, 0.04], [-0.03, 0.04, 1.05]],
     );
-    let shares = assert_2_sigma_everywhere("more iron", &SimOptions::default(), Some(iron));
+    let shares =
+        assert_2_sigma_everywhere(VEHICLES, "more iron", &SimOptions::default(), Some(iron));
     for (scenario, c1) in shares {
         if scenario == Scenario::CopterSurvey {
             assert!(c1 <= 0.80, "copter, more iron: within 1σ {c1:.3}");

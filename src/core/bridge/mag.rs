@@ -10,7 +10,6 @@ use crate::estimator::compensator::{CompInput, Estimate};
 use crate::estimator::fusion::{Systematic, Trained};
 use crate::estimator::gps::GpsState;
 use crate::estimator::heading::{self, field_is_plausible, EarthField};
-use crate::estimator::inertial::Inertial;
 use crate::estimator::mag_timing;
 use crate::estimator::reference::Reference;
 
@@ -196,7 +195,8 @@ impl Bridge {
         }
         self.inertial.observe_mag_heading(p.stamp_s, raw);
         let tilt_variance_rad2 = wmm.map_or(0.0, |f| {
-            Inertial::tilt_heading_variance_rad2(&tilt, magnetic, f.inclination_rad)
+            self.inertial
+                .tilt_heading_variance_rad2(&tilt, magnetic, f.inclination_rad)
         });
         // A configured declination overrides the WMM's: turn the horizontal
         // field to it, so field models and the raw heading agree on north.
