@@ -757,7 +757,7 @@ mod tests {
         // 0.1° in roll, none in pitch: 0.07° per axis.
         let near = aided_sigma_with_the_autopilot_off_by(0.1);
         assert!((near - 0.1 / 2f64.sqrt()).abs() < 0.01, "{near}°");
-        // Far apart, the distance says nothing of the autopilot's: the prior.
+        // Farther apart than the prior: the prior.
         let far = aided_sigma_with_the_autopilot_off_by(2.0);
         assert!(
             (far - AUTOPILOT_TILT_SIGMA_WITH_GPS_RAD.to_degrees()).abs() < 1e-9,
