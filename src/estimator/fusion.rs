@@ -43,9 +43,7 @@ use crate::estimator::readiness::Standing;
 /// correct. Without a track yaw, the offset itself, the error against the
 /// carried ATTITUDE, whose slow error then stands for what the model may
 /// have learned of its reference's. Since the last training sample the variance grows as
-/// [`Ageing`] measured on frozen copies of the model, and at least by
-/// `STALE_SIGMA_RAD_PER_S` per second (iron drifts, the model does not know
-/// it).
+/// [`Ageing`] measured on frozen copies of the model.
 ///
 /// Hard iron also drifts more slowly than a model that learns over minutes
 /// can see (a compass warming up): the [`IronDrift`] prior adds what such a
@@ -53,7 +51,10 @@ use crate::estimator::readiness::Standing;
 /// change over the age, in the heading at the site's horizontal field. A
 /// body-fixed error turns with the vehicle, so the fused heading keeps of
 /// it the share its τ-average of the heading's direction keeps, `|⟨e^{iψ}⟩|²`:
-/// all of it on a straight, little in steady turns.
+/// all of it on a straight, little in steady turns. Without that prior (set
+/// to none, or no horizontal field known) the variance grows at least by
+/// `STALE_SIGMA_RAD_PER_S` per second instead: the iron drifts, the model
+/// does not know it, and nothing else says how fast.
 ///
 /// What the fusion cannot average away is added whole: a field anomaly's
 /// variance, fading with τ, and the heading error of a tilt less certain
@@ -236,7 +237,8 @@ pub struct Systematic {
 /// Memory of the fused/per-sample variance ratio, seconds.
 const VARIANCE_WINDOW_S: f64 = 120.0;
 /// Least growth of the heading's standard deviation with time since the
-/// last training sample: 0.1° a minute.
+/// last training sample where no hard-iron stability prior is in use: 0.1°
+/// a minute.
 const STALE_SIGMA_RAD_PER_S: f64 = 0.1 * std::f64::consts::PI / 180.0 / 60.0;
 
 /// Largest yaw drift the fusion follows, rad/s: a gyro worse than 0.5°/s is
@@ -284,10 +286,16 @@ impl HeadingFusion {
         }
     }
 
+    /// Whether the hard-iron stability prior says how the iron drifts: one
+    /// is set, and the horizontal field it is turned into heading by is known.
+    fn iron_prior_in_use(&self) -> bool {
+        self.iron.sigma_mg > 0.0 && self.iron.tau_s > 0.0 && self.horizontal_mg > 0.0
+    }
+
     /// What a hard-iron drift adds to the fused heading `age_s` after the
     /// last training sample, rad².
     fn iron_variance_rad2(&self, age_s: f64) -> f64 {
-        if self.horizontal_mg <= 0.0 {
+        if !self.iron_prior_in_use() {
             return 0.0;
         }
         let [c, s] = self.heading_mean;
@@ -474,10 +482,12 @@ impl HeadingFusion {
         let drift = (0.5f64.to_radians() * age).powi(2);
         let stale = self.last_trained_t_s.map_or(0.0, |t| {
             let a = (t_s - t).max(0.0);
-            (STALE_SIGMA_RAD_PER_S * a)
-                .powi(2)
-                .max(self.ageing.map_or(0.0, |c| c.variance_at(a)))
-                + self.iron_variance_rad2(a)
+            let aged = self.ageing.map_or(0.0, |c| c.variance_at(a));
+            if self.iron_prior_in_use() {
+                aged + self.iron_variance_rad2(a)
+            } else {
+                aged.max((STALE_SIGMA_RAD_PER_S * a).powi(2))
+            }
         });
         Some((
             angle::wrap_pi(attitude_yaw_rad + o + self.rate_rad_s * age),
@@ -556,8 +566,9 @@ mod tests {
 
     /// Five minutes of training at 10 Hz on a model right within 0.5° of
     /// white noise, heading `yaw(t)`, with a 2 mG / 300 s iron prior at a
-    /// horizontal field of 200 mG: what a minute without training adds to
-    /// the variance, rad².
+    /// horizontal field of 200 mG: what the prior adds to the variance a
+    /// minute without training brings, rad². Without the prior, the least
+    /// growth (0.1° a minute) stands in its place.
     fn iron_cost(yaw: impl Fn(f64) -> f64) -> f64 {
         let mut f = HeadingFusion::new(15.0);
         f.set_iron_drift(IronDrift {
@@ -587,8 +598,12 @@ mod tests {
         without.set_iron_drift(IronDrift::default());
         let (_, v) = f.heading(360.0, 0.0).unwrap();
         let (_, v0) = without.heading(360.0, 0.0).unwrap();
-        assert!(v >= v0 && v0 >= trained);
-        v - v0
+        let floor = (STALE_SIGMA_RAD_PER_S * 60.0).powi(2);
+        assert!(
+            v0 >= trained + floor * (1.0 - 1e-9),
+            "{v0} vs {trained} + {floor}"
+        );
+        v - v0 + floor
     }
 
     #[test]

@@ -3,13 +3,13 @@
 //! returns), ten seeds per scenario, the default model.
 //!
 //! The band aimed at is 60–80 % of sent headings within 1σ and ≥ 93 % within
-//! 2σ. Every scenario is asserted at the 2σ target, the two rover courses
-//! included. At 1σ the copter survey, the car loop and the figure-8 are
-//! asserted in the band; the plane orbit (90 % on these seeds) and the rover
-//! courses (81 % and 80 %) are more cautious than that, and their bounds
-//! guard the measured level, not the target. The plane's model share,
-//! measured against the autopilot's yaw, holds that yaw's own error over
-//! the fusion's τ, which the outage's error against the truth does not.
+//! 2σ. Every scenario is asserted at the 2σ target. At 1σ the copter
+//! survey, the car loop, the figure-8 and the two rover courses are asserted
+//! in the band (the rover courses at its edge: 79 % and 80 % on these seeds);
+//! the plane orbit (90 %) is more cautious than that, and its bound guards
+//! the measured level, not the target. The plane's model share, measured
+//! against the autopilot's yaw, holds that yaw's own error over the fusion's
+//! τ, which the outage's error against the truth does not.
 //!
 //! Two cases unlike the simulator's defaults are held to the 2σ target too:
 //! an EKF3-like reference with ArduPilot's compass timing, and more iron.
@@ -122,9 +122,9 @@ fn plane_orbit_uncertainty_meets_the_2_sigma_target() {
 }
 
 #[test]
-fn the_rover_courses_uncertainty_meets_the_2_sigma_target() {
+fn the_rover_courses_uncertainty_is_in_the_band() {
     for scenario in Scenario::COURSES {
-        assert_coverage(scenario, 0.60..=0.87);
+        assert_coverage(scenario, 0.60..=0.80);
     }
 }
 
