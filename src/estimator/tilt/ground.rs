@@ -1,5 +1,5 @@
-//! The ground vehicle's nine-state filter
-//! `[roll, pitch, bias_p, bias_q, bias_r, speed, bias_ax, bias_ay, lever_arm]`:
+//! The ground vehicle's ten-state filter
+//! `[roll, pitch, bias_p, bias_q, bias_r, speed, bias_ax, bias_ay, lever_arm, bias_az]`:
 //! the no-slip and no-lift constraints on the sideways and vertical forces,
 //! the speed observations, and the standstill detector.
 
@@ -19,7 +19,8 @@ pub(super) const SPEED: usize = 5;
 pub(super) const BIAS_AX: usize = 6;
 pub(super) const BIAS_AY: usize = 7;
 pub(super) const LEVER_ARM: usize = 8;
-const GROUND_STATES: usize = 9;
+pub(super) const BIAS_AZ: usize = 9;
+const GROUND_STATES: usize = 10;
 const MIN_SPEED_VARIANCE: f64 = 1e-6;
 const MAX_SPEED_VARIANCE: f64 = 1e4;
 const MIN_ACCEL_BIAS_VARIANCE: f64 = 1e-8;
@@ -33,8 +34,8 @@ type GroundMatrix = [[f64; GROUND_STATES]; GROUND_STATES];
 
 #[derive(Debug, Clone)]
 pub(super) struct GroundState {
-    /// `[roll, pitch, bias_p, bias_q, bias_r, speed, bias_ax, bias_ay, lever_arm]`:
-    /// rad, rad/s, m/s, m/s², m.
+    /// `[roll, pitch, bias_p, bias_q, bias_r, speed, bias_ax, bias_ay, lever_arm, bias_az]`:
+    /// rad, rad/s, m/s, m/s², m, m/s².
     pub(super) x: GroundVector,
     pub(super) p: GroundMatrix,
 }
@@ -246,6 +247,7 @@ impl TiltFilter {
         p[SPEED][SPEED] = speed_var;
         p[BIAS_AX][BIAS_AX] = gc.initial_accel_bias_sigma_m_s2.powi(2);
         p[BIAS_AY][BIAS_AY] = gc.initial_accel_bias_sigma_m_s2.powi(2);
+        p[BIAS_AZ][BIAS_AZ] = gc.initial_accel_bias_sigma_m_s2.powi(2);
         p[LEVER_ARM][LEVER_ARM] = gc.lever_arm_sigma_m.powi(2);
         let mut x = [0.0; GROUND_STATES];
         x[ROLL] = (-fg[1]).atan2(-fg[2]);
@@ -306,6 +308,7 @@ impl TiltFilter {
         pn[SPEED][SPEED] += fx_var * dt * dt + gc.speed_walk_m_s_sqrt_s.powi(2) * dt;
         pn[BIAS_AX][BIAS_AX] += gc.accel_bias_walk_m_s2_sqrt_s.powi(2) * dt;
         pn[BIAS_AY][BIAS_AY] += gc.accel_bias_walk_m_s2_sqrt_s.powi(2) * dt;
+        pn[BIAS_AZ][BIAS_AZ] += gc.accel_bias_walk_m_s2_sqrt_s.powi(2) * dt;
         s.p = pn;
         s.x[ROLL] = angle::wrap_pi(phi + phi_dot * dt);
         s.x[PITCH] = (theta + theta_dot * dt).clamp(-1.5, 1.5);
@@ -328,7 +331,7 @@ impl TiltFilter {
     }
 
     /// The sideways and vertical forces against `r·v + l·ṙ + b_ay − g·sinφ·cosθ`
-    /// and `−q·v − g·cosφ·cosθ`.
+    /// and `−q·v − g·cosφ·cosθ + b_az`.
     fn fuse_constraints(
         &mut self,
         s: &mut GroundState,
@@ -373,8 +376,9 @@ impl TiltFilter {
                 h[PITCH] = GRAVITY_M_S2 * cf * st;
                 h[BIAS_Q] = v;
                 h[SPEED] = -q;
+                h[BIAS_AZ] = 1.0;
                 (
-                    -q * v - GRAVITY_M_S2 * cf * ct,
+                    -q * v - GRAVITY_M_S2 * cf * ct + s.x[BIAS_AZ],
                     gc.vertical_model_sigma_m_s2,
                 )
             };
@@ -520,7 +524,11 @@ impl TiltFilter {
         self.rejected_for_s = 0.0;
         if looks_still {
             self.counters.reinitialised += 1;
-            let (fx, fy, fz) = (f[0] - s.x[BIAS_AX], f[1] - s.x[BIAS_AY], f[2]);
+            let (fx, fy, fz) = (
+                f[0] - s.x[BIAS_AX],
+                f[1] - s.x[BIAS_AY],
+                f[2] - s.x[BIAS_AZ],
+            );
             s.x[ROLL] = (-fy).atan2(-fz);
             s.x[PITCH] = fx.atan2(fy.hypot(fz));
             s.x[SPEED] = 0.0;
@@ -606,7 +614,7 @@ fn tidy_ground(p: &mut GroundMatrix) {
         p[i][i] = p[i][i].max(MIN_BIAS_VARIANCE);
     }
     p[SPEED][SPEED] = p[SPEED][SPEED].clamp(MIN_SPEED_VARIANCE, MAX_SPEED_VARIANCE);
-    for i in [BIAS_AX, BIAS_AY] {
+    for i in [BIAS_AX, BIAS_AY, BIAS_AZ] {
         p[i][i] = p[i][i].max(MIN_ACCEL_BIAS_VARIANCE);
     }
     p[LEVER_ARM][LEVER_ARM] = p[LEVER_ARM][LEVER_ARM].max(MIN_LEVER_ARM_VARIANCE);
@@ -620,6 +628,7 @@ fn tidy_ground(p: &mut GroundMatrix) {
         p[SPEED][SPEED] = MAX_SPEED_VARIANCE;
         p[BIAS_AX][BIAS_AX] = 0.01;
         p[BIAS_AY][BIAS_AY] = 0.01;
+        p[BIAS_AZ][BIAS_AZ] = 0.01;
         p[LEVER_ARM][LEVER_ARM] = 1.0;
     }
 }

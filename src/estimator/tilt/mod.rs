@@ -32,9 +32,11 @@
 //! error, which tells the pitch from the forward accelerometer's bias.
 //! GPS speed, while there is one, and a detected standstill (speed 0, rates
 //! are the biases) correct the speed. The state is then
-//! `[roll, pitch, bias_p, bias_q, bias_r, speed, bias_ax, bias_ay, lever_arm]`:
+//! `[roll, pitch, bias_p, bias_q, bias_r, speed, bias_ax, bias_ay, lever_arm, bias_az]`:
 //! the sideways accelerometer's bias would otherwise be read as roll, or
-//! (times the speed) as a yaw-rate bias. The lever arm `l` is how far ahead
+//! (times the speed) as a yaw-rate bias, and the vertical one (times the
+//! speed) as a pitch-rate bias, which without GPS walks the pitch and with
+//! it the speed. The lever arm `l` is how far ahead
 //! of the point that does not slip (a car's rear axle) the IMU sits: there
 //! the body velocity is `(v, l·r, 0)`, which adds `l·ṙ` sideways and
 //! `−l·r²` forward; 0.1 m unmodelled is half a degree of roll in S-curves.

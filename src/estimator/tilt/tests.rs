@@ -304,3 +304,35 @@ fn given_two_tilts_when_choosing_then_the_more_certain_wins_and_says_why() {
     assert_eq!(c.reason, TiltReason::AutopilotUnavailable);
     assert!(choose(None, (f64::NAN, 0.0), 1.0).is_none());
 }
+
+/// Ten metres a second along a level straight, 100 Hz, the vertical
+/// accelerometer reading `az_bias` m/s² off: GPS speeds at 5 Hz for two
+/// minutes, then none for one. The pitch at the end, degrees.
+fn pitch_after_a_straight_without_gps(az_bias: f64) -> f64 {
+    let mut f = ground();
+    let force = [0.0, 0.0, -GRAVITY_M_S2 + az_bias];
+    for k in 0..(180 * 100) {
+        let aid = if k < 120 * 100 && k % 20 == 0 {
+            SpeedAid::Known {
+                speed_m_s: 10.0,
+                sigma_m_s: 0.1,
+            }
+        } else {
+            SpeedAid::Unknown
+        };
+        f.update(0.01, [0.0; 3], force, aid);
+    }
+    f.attitude().unwrap().pitch_rad.to_degrees()
+}
+
+#[test]
+fn given_a_vertical_accelerometer_bias_when_gps_is_lost_on_a_straight_then_the_pitch_holds() {
+    // The no-lift constraint reads a vertical force as `−q·v`: at 10 m/s
+    // a 0.08 m/s² bias (8 mG) is a pitch rate of 0.46°/s if nothing else
+    // explains it. Learned as the accelerometer's while GPS holds the
+    // speed, it stays out of the pitch once GPS is gone.
+    let unbiased = pitch_after_a_straight_without_gps(0.0);
+    let biased = pitch_after_a_straight_without_gps(0.08);
+    assert!(unbiased.abs() < 0.05, "{unbiased}°");
+    assert!(biased.abs() < 0.2, "{biased}°");
+}
