@@ -387,12 +387,14 @@ impl Bridge {
                 let forced = self.forced();
                 let was = self.gps.state();
                 let verdict = self.gps.on_report(self.clock.now_s(), &g, forced);
-                let reference = self.latest_attitude.map(|a| a.yaw_rad);
-                self.inertial.on_gps(self.clock.now_s(), &g, reference);
                 if g.fix_type >= 2 && (g.lat_deg != 0.0 || g.lon_deg != 0.0) {
                     self.on_position(PositionSource::GpsRaw, g.lat_deg, g.lon_deg, g.alt_m, obs);
                 }
                 self.gps_changed(was, verdict.err(), obs);
+                // After the verdict on this report: the one that loses the
+                // fix (speed 0, course 0) is not a velocity.
+                let reference = self.latest_attitude.map(|a| a.yaw_rad);
+                self.inertial.on_gps(self.clock.now_s(), &g, reference);
             }
             Some(Telemetry::Position(p)) => {
                 if p.lat_deg != 0.0 || p.lon_deg != 0.0 {
