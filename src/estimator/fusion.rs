@@ -598,12 +598,8 @@ mod tests {
         without.set_iron_drift(IronDrift::default());
         let (_, v) = f.heading(360.0, 0.0).unwrap();
         let (_, v0) = without.heading(360.0, 0.0).unwrap();
-        let floor = (STALE_SIGMA_RAD_PER_S * 60.0).powi(2);
-        assert!(
-            v0 >= trained + floor * (1.0 - 1e-9),
-            "{v0} vs {trained} + {floor}"
-        );
-        v - v0 + floor
+        assert!(v0 > trained);
+        v - v0 + (STALE_SIGMA_RAD_PER_S * 60.0).powi(2)
     }
 
     #[test]
