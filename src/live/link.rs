@@ -42,11 +42,51 @@ impl<T> Drop for TaskGuard<T> {
 pub(crate) type Conn = AsyncConnection<MavMessage>;
 
 pub(crate) async fn connect(url: &str) -> std::io::Result<Conn> {
-    let mut c = mavlink::connect_async::<MavMessage>(url).await?;
+    let mut c = match url.strip_prefix("udpin:") {
+        Some(address) => {
+            let socket = udp_in_socket(address)?;
+            mavlink::AsyncConnectable::connect_async::<MavMessage>(
+                &mavlink::UdpConfig::from_socket(socket, mavlink::UdpMode::Udpin)?,
+            )
+            .await?
+        }
+        None => mavlink::connect_async::<MavMessage>(url).await?,
+    };
     // ArduPilot ports may speak v1; we send v2.
     c.set_allow_recv_any_version(true);
     c.set_protocol_version(mavlink::MavlinkVersion::V2);
     Ok(c)
+}
+
+/// What a UDP input socket asks the kernel to hold for it, bytes.
+///
+/// Linux's default (`net.core.rmem_default`, 208 KiB) is about 170
+/// datagrams: a few milliseconds of a fast log replayed at speed, or of a
+/// router's bursts while the machine is busy with something else. What the
+/// kernel grants is capped by `net.core.rmem_max`.
+const UDP_RECV_BUFFER: usize = 4 << 20;
+
+/// The socket of a `udpin:` link: bound as the `mavlink` crate would bind it,
+/// with a larger receive buffer, so datagrams wait in the kernel while the
+/// bridge is not scheduled instead of being dropped.
+fn udp_in_socket(address: &str) -> std::io::Result<std::net::UdpSocket> {
+    use std::net::ToSocketAddrs;
+    let addr = address.to_socket_addrs()?.next().ok_or_else(|| {
+        std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("{address}: resolves to no address"),
+        )
+    })?;
+    let socket = socket2::Socket::new(
+        socket2::Domain::for_address(addr),
+        socket2::Type::DGRAM,
+        Some(socket2::Protocol::UDP),
+    )?;
+    if let Err(e) = socket.set_recv_buffer_size(UDP_RECV_BUFFER) {
+        tracing::debug!("{address}: receive buffer left at the system's default: {e}");
+    }
+    socket.bind(&addr.into())?;
+    Ok(socket.into())
 }
 
 /// Opens the connection to the autopilot, at the start and at every
@@ -235,5 +275,33 @@ pub(super) async fn drive_link<K: Connector>(
         if tx.send(Inbound::Down(why)).await.is_err() {
             return;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_udp_input_socket_gets_the_larger_receive_buffer_the_system_allows() {
+        let socket = udp_in_socket("127.0.0.1:0").unwrap();
+        let granted = socket2::SockRef::from(&socket).recv_buffer_size().unwrap();
+        // Linux caps the request at net.core.rmem_max and reports twice what
+        // it keeps (the rest is its bookkeeping).
+        let cap = std::fs::read_to_string("/proc/sys/net/core/rmem_max")
+            .ok()
+            .and_then(|s| s.trim().parse::<usize>().ok())
+            .unwrap_or(UDP_RECV_BUFFER);
+        assert!(
+            granted >= UDP_RECV_BUFFER.min(cap),
+            "{granted} bytes granted, {cap} allowed"
+        );
+    }
+
+    #[test]
+    fn a_udp_input_address_that_names_no_socket_is_an_error_naming_it() {
+        let e = udp_in_socket("127.0.0.1").unwrap_err();
+        assert!(e.to_string().contains("address"), "{e}");
+        assert!(udp_in_socket("no-such-host.invalid:14550").is_err());
     }
 }

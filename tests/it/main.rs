@@ -25,6 +25,5 @@ mod persistence;
 mod poisoning;
 mod readiness;
 mod replay;
-mod soak;
 mod tlog_reader;
 mod uncertainty;

@@ -14,6 +14,9 @@
 //! gigabyte in memory): a level vehicle turning circles, its field the World
 //! Magnetic Model's at the place plus a hard-iron offset. The CI version flies
 //! 10 minutes; `cargo test --release --test soak -- --ignored` flies 2 hours.
+//!
+//! A test binary of its own: cargo runs test binaries one after another, so
+//! the bridge does not share the machine's cores with the other tests.
 
 use std::net::{SocketAddr, UdpSocket};
 use std::process::{Child, Command, Stdio};
@@ -38,6 +41,8 @@ const HARD_IRON_MG: [f64; 3] = [40.0, -30.0, 15.0];
 /// Packets are batched into datagrams of at most this many bytes, as a
 /// serial-to-UDP bridge would.
 const DATAGRAM: usize = 1200;
+/// The autopilot's system and component.
+const AP: (u8, u8) = (1, 1);
 
 /// The true yaw (rad) and yaw rate (rad/s) at `t` s: circles of about a
 /// minute with a slow weave, so every heading sector is visited.
@@ -50,6 +55,16 @@ fn yaw(t: f64) -> (f64, f64) {
 
 fn in_outage(t: f64, outages: &[(f64, f64)]) -> bool {
     outages.iter().any(|&(a, b)| t >= a && t < b)
+}
+
+fn heartbeat() -> MavMessage {
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        mavtype: MavType::MAV_TYPE_GROUND_ROVER,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+        system_status: MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+        ..Default::default()
+    })
 }
 
 /// Streams the flight's packets, step by step (one RAW_IMU period each).
@@ -90,7 +105,6 @@ impl Flight {
 
     /// The packets of step `k` (at `k / IMU_HZ` s); returns how many.
     fn step(&mut self, k: u64, out: &mut Vec<u8>) -> u64 {
-        const AP: (u8, u8) = (1, 1);
         let t = k as f64 / IMU_HZ as f64;
         let boot_ms = (10_000.0 + t * 1e3) as u32;
         let boot_us = 10_000_000 + k * 1_000_000 / IMU_HZ;
@@ -149,14 +163,7 @@ impl Flight {
             count += 1;
         }
         if k.is_multiple_of(IMU_HZ) {
-            let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-                mavtype: MavType::MAV_TYPE_GROUND_ROVER,
-                autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
-                system_status: MavState::MAV_STATE_ACTIVE,
-                mavlink_version: 3,
-                ..Default::default()
-            });
-            self.push(out, AP, &hb);
+            self.push(out, AP, &heartbeat());
             count += 1;
         }
         // 1000 unrelated messages a second: five a step at 200 Hz.
@@ -280,23 +287,41 @@ fn soak(flight_s: f64) {
         ),
     )
     .unwrap();
-    let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
-    let addr = socket.local_addr().unwrap();
+    // The bridge listens (`udpin:`, as on a companion computer) on a port
+    // that was free a moment ago.
+    let peer: SocketAddr = UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap();
     let child = Command::new(env!("CARGO_BIN_EXE_magbridge"))
         .args(["run", "--config"])
         .arg(&cfg)
-        .args(["--connect", &format!("udpout:{addr}")])
+        .args(["--connect", &format!("udpin:{peer}")])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
     let child = Kill(child);
     let pid = child.0.id();
+    let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
     socket
-        .set_read_timeout(Some(Duration::from_secs(10)))
+        .set_read_timeout(Some(Duration::from_millis(100)))
         .unwrap();
+    // Heartbeats until the bridge answers: then it is bound and knows us.
+    let mut hello = Vec::new();
+    Flight::new(Vec::new()).push(&mut hello, AP, &heartbeat());
     let mut buf = [0u8; 2048];
-    let (_, peer): (usize, SocketAddr) = socket.recv_from(&mut buf).unwrap();
+    let waited = Instant::now();
+    let mut hellos = 0u64;
+    while socket.recv_from(&mut buf).is_err() {
+        assert!(
+            waited.elapsed() < Duration::from_secs(10),
+            "the bridge never answered"
+        );
+        if socket.send_to(&hello, peer).is_ok() {
+            hellos += 1;
+        }
+    }
 
     let back = Arc::new(Mutex::new(Back::default()));
     let stop = Arc::new(AtomicBool::new(false));
@@ -322,7 +347,7 @@ fn soak(flight_s: f64) {
     let cpu0 = cpu_s(pid).unwrap();
     let start = Instant::now();
     let mut out = Vec::with_capacity(2 * DATAGRAM);
-    let (mut sent, mut datagrams, mut late_max_s) = (0u64, 0u64, 0.0f64);
+    let (mut sent, mut datagrams, mut late_max_s) = (hellos, 0u64, 0.0f64);
     for k in 0..steps {
         let due = start + Duration::from_secs_f64(k as f64 / IMU_HZ as f64 / SPEED);
         let now = Instant::now();
@@ -332,13 +357,8 @@ fn soak(flight_s: f64) {
                 datagrams += 1;
                 out.clear();
             }
-            while Instant::now() < due {
-                if due - Instant::now() > Duration::from_millis(1) {
-                    std::thread::sleep(Duration::from_micros(500));
-                } else {
-                    std::thread::yield_now();
-                }
-            }
+            // Sleeps rather than spins: the bridge needs the cores more.
+            std::thread::sleep(due - now);
         } else {
             late_max_s = late_max_s.max((now - due).as_secs_f64());
         }
