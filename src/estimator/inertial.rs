@@ -33,11 +33,6 @@ const MAX_COURSE_AGE_S: f64 = 1.5;
 /// Without a velocity source the autopilot's roll and pitch drift apart from
 /// the truth over about this long (3–4.4° after one to two minutes measured).
 const AUTOPILOT_TILT_DEGRADE_S: f64 = 60.0;
-/// Without GPS the gap to the autopilot's tilt is its drift only beyond this
-/// many times our own tilt's variance (2σ): in steady turns a ground filter's
-/// speed, and with it its tilt, is less certain than it says (a 1–1.6° error
-/// at a claimed 0.5° seen on the car loop).
-const OWN_TILT_DOUBT: f64 = 4.0;
 /// Memory of the gap between the autopilot's tilt and ours without GPS, s:
 /// EKF3's roll and pitch, unaided, move by a degree and more within seconds
 /// of GPS loss in a turn; a drift must be seen that soon.
@@ -50,8 +45,8 @@ const MAX_CARRY_AHEAD_S: f64 = 0.5;
 /// every 20 s).
 const GYRO_HISTORY_S: f64 = 40.0;
 /// The autopilot's tilt counts as drifted once it is this far (RMS per
-/// axis) beyond how far ours was from it with GPS and beyond twice our own
-/// σ: at an inclination of 60° and more, half a degree of tilt is a degree
+/// axis) beyond how far ours was from it with GPS and beyond our own σ: at
+/// an inclination of 60° and more, half a degree of tilt is a degree
 /// of heading.
 const MIN_SHOWN_DRIFT_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
 /// Speed assumed for the centripetal error of our unaided tilt in a turn
@@ -240,14 +235,15 @@ impl Inertial {
                 let gap2 = 0.5 * (angle::diff(t.roll_rad, r).powi(2) + (t.pitch_rad - p).powi(2));
                 // With GPS the gap is how far ours is from a good tilt.
                 // Without it, what ours cannot explain by its own variance
-                // at twice its σ (ours is not always as good as it says) is
-                // the autopilot's drift; the mean starts from where it was
+                // is the autopilot's drift (the ground filter's tilt without
+                // GPS on the simulated car loop: 0.35–0.55° per axis at a
+                // claimed 0.55–0.65°); the mean starts from where it was
                 // with GPS: one sample is no evidence of a drift.
                 let (ms, memory_s, start, gap2) = if self.gps_healthy() {
                     (&mut self.own_tilt_ms_rad2, OWN_TILT_CHECK_S, gap2, gap2)
                 } else {
                     let start = self.own_tilt_ms_rad2.unwrap_or(gap2);
-                    let excess = (gap2 - OWN_TILT_DOUBT * own_variance).max(0.0);
+                    let excess = (gap2 - own_variance).max(0.0);
                     (
                         &mut self.outage_gap_ms_rad2,
                         OUTAGE_GAP_MEMORY_S,

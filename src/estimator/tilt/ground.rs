@@ -375,7 +375,13 @@ impl TiltFilter {
                 h[ROLL] = GRAVITY_M_S2 * sf * ct;
                 h[PITCH] = GRAVITY_M_S2 * cf * st;
                 h[BIAS_Q] = v;
-                h[SPEED] = -q;
+                // Not the speed: on a rough road the body pitches on its
+                // springs (0.2° at 1–2 Hz is 0.45 m/s² of `q·v` at 11 m/s)
+                // while the path does not, and that `q` is in the innovation
+                // and in this slope alike. Every update then pulled the speed
+                // towards zero (by `q²·v`): 14 m/s lost in a minute without
+                // GPS on a straight. The speed has the forward accelerometer,
+                // the turns and the speed observations.
                 h[BIAS_AZ] = 1.0;
                 (
                     -q * v - GRAVITY_M_S2 * cf * ct + s.x[BIAS_AZ],

@@ -336,3 +336,48 @@ fn given_a_vertical_accelerometer_bias_when_gps_is_lost_on_a_straight_then_the_p
     assert!(unbiased.abs() < 0.05, "{unbiased}°");
     assert!(biased.abs() < 0.2, "{biased}°");
 }
+
+/// A straight at 11 m/s on a rough road: the body pitches 0.2° on its
+/// springs at 1.9 Hz while the path stays level. GPS speed for 120 s, then
+/// none for 60 s. Returns the speed error and the pitch error's RMS over
+/// the last 60 s.
+fn rough_straight_without_gps() -> (f64, f64) {
+    let mut f = ground();
+    let (amplitude, hz) = (0.2f64.to_radians(), 1.9);
+    let w = std::f64::consts::TAU * hz;
+    let dt = 0.01;
+    let mut ms = 0.0;
+    let mut n = 0;
+    for k in 0..(180 * 100) {
+        let t = k as f64 * dt;
+        let theta = amplitude * (w * t).sin();
+        let q = amplitude * w * (w * t).cos();
+        let force = [GRAVITY_M_S2 * theta.sin(), 0.0, -GRAVITY_M_S2 * theta.cos()];
+        let aid = if k < 120 * 100 && k % 20 == 0 {
+            SpeedAid::Known {
+                speed_m_s: 11.0,
+                sigma_m_s: 0.1,
+            }
+        } else {
+            SpeedAid::Unknown
+        };
+        f.update(dt, [0.0, q, 0.0], force, aid);
+        if k >= 120 * 100 {
+            let e = f.attitude().unwrap().pitch_rad - theta;
+            ms += e * e;
+            n += 1;
+        }
+    }
+    let speed = f.speed().unwrap().speed_m_s;
+    (speed - 11.0, (ms / n as f64).sqrt().to_degrees())
+}
+
+#[test]
+fn given_a_body_pitching_on_its_springs_when_gps_is_lost_then_speed_and_pitch_hold() {
+    // The no-lift constraint's `−q·v` with the body's pitch rate reads
+    // 0.45 m/s² of vertical force that is not there; let into the speed, it
+    // took 14 m/s of it within the minute.
+    let (speed_err, pitch_rms) = rough_straight_without_gps();
+    assert!(speed_err.abs() < 0.5, "{speed_err} m/s");
+    assert!(pitch_rms < 0.1, "{pitch_rms}°");
+}
