@@ -305,6 +305,19 @@ fn given_two_tilts_when_choosing_then_the_more_certain_wins_and_says_why() {
     assert!(choose(None, (f64::NAN, 0.0), 1.0).is_none());
 }
 
+/// Step `k` at 100 Hz of a drive with GPS speeds (`speed_m_s`) at 5 Hz for
+/// two minutes, none after.
+fn gps_speed_for_two_minutes(k: usize, speed_m_s: f64) -> SpeedAid {
+    if k < 120 * 100 && k % 20 == 0 {
+        SpeedAid::Known {
+            speed_m_s,
+            sigma_m_s: 0.1,
+        }
+    } else {
+        SpeedAid::Unknown
+    }
+}
+
 /// Ten metres a second along a level straight, 100 Hz, the vertical
 /// accelerometer reading `az_bias` m/s² off: GPS speeds at 5 Hz for two
 /// minutes, then none for one. The pitch at the end, degrees.
@@ -312,14 +325,7 @@ fn pitch_after_a_straight_without_gps(az_bias: f64) -> f64 {
     let mut f = ground();
     let force = [0.0, 0.0, -GRAVITY_M_S2 + az_bias];
     for k in 0..(180 * 100) {
-        let aid = if k < 120 * 100 && k % 20 == 0 {
-            SpeedAid::Known {
-                speed_m_s: 10.0,
-                sigma_m_s: 0.1,
-            }
-        } else {
-            SpeedAid::Unknown
-        };
+        let aid = gps_speed_for_two_minutes(k, 10.0);
         f.update(0.01, [0.0; 3], force, aid);
     }
     f.attitude().unwrap().pitch_rad.to_degrees()
@@ -353,14 +359,7 @@ fn rough_straight_without_gps() -> (f64, f64) {
         let theta = amplitude * (w * t).sin();
         let q = amplitude * w * (w * t).cos();
         let force = [GRAVITY_M_S2 * theta.sin(), 0.0, -GRAVITY_M_S2 * theta.cos()];
-        let aid = if k < 120 * 100 && k % 20 == 0 {
-            SpeedAid::Known {
-                speed_m_s: 11.0,
-                sigma_m_s: 0.1,
-            }
-        } else {
-            SpeedAid::Unknown
-        };
+        let aid = gps_speed_for_two_minutes(k, 11.0);
         f.update(dt, [0.0, q, 0.0], force, aid);
         if k >= 120 * 100 {
             let e = f.attitude().unwrap().pitch_rad - theta;
