@@ -299,7 +299,7 @@ mod tests {
     }
 
     #[test]
-    fn a_udp_input_address_that_names_no_socket_is_an_error_naming_it() {
+    fn a_udp_input_address_that_names_no_socket_is_an_error() {
         let e = udp_in_socket("127.0.0.1").unwrap_err();
         assert!(e.to_string().contains("address"), "{e}");
         assert!(udp_in_socket("no-such-host.invalid:14550").is_err());
