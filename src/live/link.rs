@@ -66,24 +66,33 @@ pub(crate) async fn connect(url: &str) -> std::io::Result<Conn> {
 /// kernel grants is capped by `net.core.rmem_max`.
 const UDP_RECV_BUFFER: usize = 4 << 20;
 
-/// The socket of a `udpin:` link: bound as the `mavlink` crate would bind it,
-/// with a larger receive buffer, so datagrams wait in the kernel while the
-/// bridge is not scheduled instead of being dropped.
+/// The socket of a `udpin:` link: bound as the `mavlink` crate would bind it
+/// (the first of the address's resolutions that binds), with a larger
+/// receive buffer, so datagrams wait in the kernel while the bridge is not
+/// scheduled instead of being dropped.
 fn udp_in_socket(address: &str) -> std::io::Result<std::net::UdpSocket> {
     use std::net::ToSocketAddrs;
-    let addr = address.to_socket_addrs()?.next().ok_or_else(|| {
-        std::io::Error::new(
-            std::io::ErrorKind::InvalidInput,
-            format!("{address}: resolves to no address"),
-        )
-    })?;
+    let mut last = std::io::Error::new(
+        std::io::ErrorKind::InvalidInput,
+        format!("{address}: resolves to no address"),
+    );
+    for addr in address.to_socket_addrs()? {
+        match bind_udp(addr) {
+            Ok(socket) => return Ok(socket),
+            Err(e) => last = e,
+        }
+    }
+    Err(last)
+}
+
+fn bind_udp(addr: std::net::SocketAddr) -> std::io::Result<std::net::UdpSocket> {
     let socket = socket2::Socket::new(
         socket2::Domain::for_address(addr),
         socket2::Type::DGRAM,
         Some(socket2::Protocol::UDP),
     )?;
     if let Err(e) = socket.set_recv_buffer_size(UDP_RECV_BUFFER) {
-        tracing::debug!("{address}: receive buffer left at the system's default: {e}");
+        tracing::debug!("{addr}: receive buffer left at the system's default: {e}");
     }
     socket.bind(&addr.into())?;
     Ok(socket.into())
@@ -303,5 +312,11 @@ mod tests {
         let e = udp_in_socket("127.0.0.1").unwrap_err();
         assert!(e.to_string().contains("address"), "{e}");
         assert!(udp_in_socket("no-such-host.invalid:14550").is_err());
+    }
+
+    #[test]
+    fn a_udp_input_address_by_name_binds() {
+        let socket = udp_in_socket("localhost:0").unwrap();
+        assert!(socket.local_addr().unwrap().ip().is_loopback());
     }
 }
