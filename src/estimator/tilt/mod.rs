@@ -26,8 +26,10 @@
 //! body velocity is `(v, 0, 0)` and its specific force (FRD) is
 //! `f = (v̇ + g·sinθ, r·v − g·sinφ·cosθ, −q·v − g·cosφ·cosθ)`. With the speed
 //! `v` a state, propagated by `v̇ = f_x − b_ax − g·sinθ`, the sideways and
-//! vertical forces become measurements of roll, pitch and speed at every
-//! sample, turning or not; the yaw rate's variation in S-curves tells the
+//! vertical forces become measurements of roll and pitch at every sample,
+//! turning or not, and the sideways one of the speed too (the vertical one's
+//! `q` is mostly the body pitching on its springs, which the path does not
+//! do, so it is kept away from the speed); the yaw rate's variation in S-curves tells the
 //! speed from the roll, and through a turn a pitch error becomes a roll
 //! error, which tells the pitch from the forward accelerometer's bias.
 //! GPS speed, while there is one, and a detected standstill (speed 0, rates
